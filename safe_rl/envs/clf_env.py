@@ -1,0 +1,122 @@
+"""A batched TorchRL environment for any CLF-constrained system.
+
+The action is the base controller's parameter ``w``; each step integrates the closed loop
+``ẋ = f(x) + g(x)·κ(x, w)`` over one decision interval with ``w`` held and the feedback law
+evaluated at every integrator stage. The env is stateless (the state travels in the
+tensordict), lanes reset independently, and the trial's time in seconds is an output.
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from safe_rl.integration import Integrator
+from safe_rl.integration.integrator import IntegratorConfig
+from safe_rl.systems.base import ControlAffineSystem
+
+
+class CLFEnv(EnvBase):
+    """``batch_size=[num_envs]`` lanes of ``system`` under its base controller family.
+
+    Keys: ``observation`` (the wrapped state, ``(N, n)``), ``time`` (seconds since the lane's
+    reset, ``(N, 1)``; on the step that reaches the goal it is the precise end-time),
+    ``action`` (``w``, ``(N, 1)``, bounded to the family's effective range), ``reward``
+    (−1 per step), ``terminated`` (entered the goal), ``truncated`` (``system.max_steps``
+    decisions without reaching it).
+
+    The env itself clamps ``w`` into range and maps NaN to ``system.param_fallback`` as a last
+    line of defence; wrap it in :class:`~safe_rl.transforms.LyapunovConstraint` (as
+    :func:`safe_rl.make_env` does) to accept any action and count the corrections.
+
+    Example:
+        >>> import torch
+        >>> from safe_rl.envs import CLFEnv
+        >>> from safe_rl.systems import Pendulum
+        >>> env = CLFEnv(Pendulum(), num_envs=4)
+        >>> td = env.reset()
+        >>> td["action"] = torch.full((4, 1), 0.225, dtype=torch.float64)
+        >>> env.step(td)["next", "time"].squeeze(-1).tolist()
+        [0.25, 0.25, 0.25, 0.25]
+    """
+
+    def __init__(self, system: ControlAffineSystem, num_envs: int = 1, *,
+                 integrator: IntegratorConfig | None = None, device: torch.device | str = "cpu",
+                 dtype: torch.dtype = torch.float64, max_steps: int | None = None) -> None:
+        if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
+            raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
+        if not system.decision_interval > 0:
+            raise ValueError(f"dt (system.decision_interval) must be > 0, got {system.decision_interval!r}")
+        max_steps = system.max_steps if max_steps is None else max_steps
+        if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
+            raise ValueError(f"max_steps must be an integer >= 1, got {max_steps!r}")
+        if not dtype.is_floating_point:
+            raise ValueError(f"dtype must be a floating-point dtype, got {dtype}")
+        super().__init__(device=device, batch_size=torch.Size([num_envs]))
+        self.system = system
+        self.dt = float(system.decision_interval)
+        self.max_steps = max_steps
+        self.dtype = dtype
+        self.integrator = Integrator(system.closed_loop, system.goal_event, self.dt, integrator)
+        self._make_specs()
+
+    # ---- specs ------------------------------------------------------------------------------
+    def _make_specs(self) -> None:
+        n, dev, dt = self.batch_size[0], self.device, self.dtype
+        sys_ = self.system
+        self.observation_spec = Composite(
+            observation=Unbounded((n, sys_.state_dim), dtype=dt, device=dev),
+            time=Unbounded((n, 1), dtype=dt, device=dev),
+            shape=(n,), device=dev,
+        )
+        self.action_spec = Bounded(low=sys_.param_low, high=sys_.param_high, shape=(n, 1), dtype=dt,
+                                   device=dev)
+        self.reward_spec = Unbounded((n, 1), dtype=dt, device=dev)
+        self.done_spec = Composite(
+            done=Categorical(2, (n, 1), dtype=torch.bool, device=dev),
+            terminated=Categorical(2, (n, 1), dtype=torch.bool, device=dev),
+            truncated=Categorical(2, (n, 1), dtype=torch.bool, device=dev),
+            shape=(n,), device=dev,
+        )
+
+    # ---- EnvBase hooks ----------------------------------------------------------------------
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        """Start state for the lanes in ``_reset`` (all lanes without it); keep the others."""
+        n = self.batch_size[0]
+        x0 = self.system.start_state(n, dtype=self.dtype, device=self.device)
+        t0 = torch.zeros(n, 1, dtype=self.dtype, device=self.device)
+        mask = None if tensordict is None else tensordict.get("_reset", None)
+        if mask is not None and "observation" in tensordict.keys():
+            mask = mask.reshape(n, 1)
+            x0 = torch.where(mask, x0, tensordict.get("observation"))
+            t0 = torch.where(mask, t0, tensordict.get("time"))
+        false = torch.zeros(n, 1, dtype=torch.bool, device=self.device)
+        return TensorDict(observation=x0, time=t0, done=false, terminated=false.clone(),
+                          truncated=false.clone(), batch_size=self.batch_size, device=self.device)
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Integrate one decision interval for every lane with its ``w`` held."""
+        x = tensordict.get("observation")
+        t = tensordict.get("time")
+        w = self.clamp_param(tensordict.get("action"))
+        result = self.integrator(x, w)
+        hit = result.hit.unsqueeze(-1)
+        t_next = t + torch.where(hit, result.hit_time.unsqueeze(-1), torch.full_like(t, self.dt))
+        truncated = ~hit & (t_next >= (self.max_steps - 0.5) * self.dt)
+        return TensorDict(
+            observation=self.system.wrap(result.x), time=t_next,
+            reward=torch.full_like(t, -1.0), done=hit | truncated, terminated=hit, truncated=truncated,
+            batch_size=self.batch_size, device=self.device,
+        )
+
+    def clamp_param(self, w: torch.Tensor) -> torch.Tensor:
+        """Last line of defence: NaN to the fallback, everything else clamped into range."""
+        s = self.system
+        w = torch.nan_to_num(w.to(self.dtype), nan=s.param_fallback, posinf=s.param_high, neginf=s.param_low)
+        return w.clamp(s.param_low, s.param_high)
+
+    def _set_seed(self, seed: int | None) -> None:
+        """The dynamics and start state are deterministic; nothing random to seed here."""
+        self._seed = seed

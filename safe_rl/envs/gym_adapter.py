@@ -1,0 +1,71 @@
+"""A gymnasium view of one lane of a constrained env: ``gymnasium.make("safe_rl/Pendulum-v0")``."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from safe_rl.envs.factory import make_env
+
+
+class GymCLFEnv(gym.Env):
+    """A single-lane gymnasium env around ``make_env(system)``; any action is sanitized.
+
+    Observations are the wrapped state; the action is ``w`` in the family's effective range
+    (values outside it are mapped in and reported as ``info["action_corrected"]``). ``info``
+    also carries ``time``, ``lyapunov`` and ``lyapunov_violation``.
+
+    Example:
+        >>> import gymnasium as gym
+        >>> import safe_rl  # registers the ids
+        >>> env = gym.make("safe_rl/Pendulum-v0")
+        >>> obs, info = env.reset(seed=0)
+        >>> obs.shape
+        (2,)
+    """
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, system: str = "pendulum", **kwargs: Any) -> None:
+        super().__init__()
+        self._env = make_env(system, num_envs=1, **kwargs)
+        s = self._env.base_env.system
+        high = np.array([math.pi if p is not None else np.inf for p in s.periods], dtype=np.float64)
+        self.observation_space = gym.spaces.Box(-high, high, dtype=np.float64)
+        self.action_space = gym.spaces.Box(s.param_low, s.param_high, shape=(1,), dtype=np.float64)
+        self._td = None
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        self._td = self._env.reset()
+        return self._obs(self._td), {"time": 0.0}
+
+    def step(self, action):
+        if self._td is None:
+            raise RuntimeError("call reset() before step()")
+        a = torch.as_tensor(np.asarray(action, dtype=np.float64).reshape(1, 1))
+        td = self._env.step(self._td.set("action", a))
+        nxt = td["next"]
+        self._td = nxt.exclude("reward", "done", "terminated", "truncated")
+        info = {
+            "time": float(nxt["time"]), "lyapunov": float(nxt["lyapunov"]),
+            "lyapunov_violation": bool(nxt["lyapunov_violation"]),
+            "action_corrected": bool(nxt["action_corrected"]),
+        }
+        return (self._obs(nxt), float(nxt["reward"]), bool(nxt["terminated"]), bool(nxt["truncated"]), info)
+
+    @staticmethod
+    def _obs(td) -> np.ndarray:
+        obs = td["observation"][0].cpu().numpy().astype(np.float64)
+        return obs
+
+
+def register_gym_envs() -> None:
+    """Register ``safe_rl/Pendulum-v0`` (idempotent)."""
+    if "safe_rl/Pendulum-v0" not in gym.registry:
+        gym.register(id="safe_rl/Pendulum-v0", entry_point="safe_rl.envs.gym_adapter:GymCLFEnv",
+                     kwargs={"system": "pendulum"})

@@ -1,0 +1,107 @@
+"""Batched Dormand–Prince RK5(4) with per-lane adaptive steps (MATLAB ode45's method).
+
+Every lane integrates ``ẋ = rhs(x, w)`` over the same interval with its own step size and the
+standard error-per-step controller; a lane whose accepted step enters the goal stops at the
+crossing located on the step's Hermite interpolant (``events.first_crossing``).
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import torch
+
+from safe_rl.integration.events import IntervalResult, first_crossing
+
+Rhs = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+
+# Dormand & Prince (1980): stage matrix, 5th-order weights, error weights E = B5 − B4.
+_A = (
+    (1 / 5,),
+    (3 / 40, 9 / 40),
+    (44 / 45, -56 / 15, 32 / 9),
+    (19372 / 6561, -25360 / 2187, 64448 / 6561, -212 / 729),
+    (9017 / 3168, -355 / 33, 46732 / 5247, 49 / 176, -5103 / 18656),
+)
+_B5 = (35 / 384, 0.0, 500 / 1113, 125 / 192, -2187 / 6784, 11 / 84)
+_E = (71 / 57600, 0.0, -71 / 16695, 71 / 1920, -17253 / 339200, 22 / 525, -1 / 40)
+
+SAFETY = 0.9
+MIN_FACTOR = 0.2
+MAX_FACTOR = 5.0
+
+
+def dopri5_attempt(rhs: Rhs, event: Callable | None, rtol: float, atol: float, x, k1, w, h, g0):
+    """One trial step of size ``h`` (``(N, 1)``) from ``x`` with ``k1 = rhs(x, w)``.
+
+    Returns ``(x_new, k7, error_norm, inside, s_hit, x_at)``: the 5th-order solution, the
+    vector field there (first stage of the next step), the scaled RMS error (``≤ 1`` accepts),
+    and the goal-entry data of ``first_crossing`` (all ``False`` without an event).
+    """
+    ks = [k1]
+    for row in _A:
+        incr = sum(a * k for a, k in zip(row, ks) if a != 0.0)
+        ks.append(rhs(x + h * incr, w))
+    x_new = x + h * sum(b * k for b, k in zip(_B5, ks) if b != 0.0)
+    k7 = rhs(x_new, w)
+    ks.append(k7)
+    err = h * sum(e * k for e, k in zip(_E, ks) if e != 0.0)
+    scale = atol + rtol * torch.maximum(x.abs(), x_new.abs())
+    error_norm = (err / scale).pow(2).mean(-1, keepdim=True).sqrt()  # (N, 1)
+    if event is None:
+        no = torch.zeros_like(h, dtype=torch.bool)
+        return x_new, k7, error_norm, no, torch.ones_like(h), x_new
+    inside, s_hit, x_at = first_crossing(event, x, k1, x_new, k7, h, g0)
+    return x_new, k7, error_norm, inside, s_hit, x_at
+
+
+def integrate_dopri5(rhs: Rhs, x0: torch.Tensor, w: torch.Tensor, duration: float, *,
+                     event: Callable | None = None, rtol: float = 1e-6, atol: float = 1e-9,
+                     h0: torch.Tensor | None = None, max_attempts: int = 100_000,
+                     attempt_fn: Callable | None = None) -> IntervalResult:
+    """Integrate every lane of ``x0`` (``(N, n)``) over ``[0, duration]`` with ``w`` held.
+
+    Args:
+        rhs: batched vector field ``(x, w) -> ẋ``; it may switch discontinuously (the step
+            controller then shrinks the step around the switch).
+        x0: initial states; ``w``: the held controller parameters, ``(N, p)``.
+        duration: interval length in seconds.
+        event: optional goal event ``(N, n) -> (N,)``, ``≤ 0`` inside the goal.
+        rtol, atol: error tolerances (MATLAB's ode45 defaults are 1e-3 and 1e-6).
+        h0: optional first step size per lane ``(N, 1)``, e.g. ``next_h`` of the last interval.
+        max_attempts: guard against a collapsing step size; exceeded raises ``RuntimeError``.
+        attempt_fn: optional compiled ``functools.partial(dopri5_attempt, rhs, event, rtol, atol)``.
+    """
+    t = torch.zeros(x0.shape[0], 1, dtype=x0.dtype, device=x0.device)
+    h = torch.full_like(t, duration / 4) if h0 is None else h0.clone()
+    x = x0
+    k1 = rhs(x, w)
+    g0 = event(x).unsqueeze(-1) if event is not None else None
+    active = torch.ones_like(t, dtype=torch.bool)
+    hit = torch.zeros_like(active)
+    x_hit, t_hit = x, torch.full_like(t, duration)
+    fn = attempt_fn or (lambda *a: dopri5_attempt(rhs, event, rtol, atol, *a))
+    attempts = 0
+    while bool(active.any()):
+        attempts += 1
+        if attempts > max_attempts:
+            raise RuntimeError(f"dopri5: more than {max_attempts} step attempts in one interval; "
+                               "the step size collapsed (is the vector field finite?)")
+        h_try = torch.minimum(h, duration - t).clamp_min(1e-12)
+        x_new, k7, err, inside, s_hit, x_at = fn(x, k1, w, h_try, g0)
+        accept = active & (err <= 1.0)
+        new = accept & inside
+        x_hit = torch.where(new, x_at, x_hit)
+        t_hit = torch.where(new, t + s_hit * h_try, t_hit)
+        hit = hit | new
+        x = torch.where(accept, x_new, x)
+        k1 = torch.where(accept, k7, k1)
+        t = torch.where(accept, t + h_try, t)
+        if event is not None:
+            g0 = torch.where(accept, event(x_new).unsqueeze(-1), g0)
+        factor = (SAFETY * err.clamp_min(1e-10).pow(-0.2)).clamp(MIN_FACTOR, MAX_FACTOR)
+        h = torch.where(active, h_try * factor, h)
+        active = active & ~hit & (t < duration * (1 - 1e-12))
+    x = torch.where(hit, x_hit, x)
+    return IntervalResult(x=x, hit=hit.squeeze(-1), hit_time=t_hit.squeeze(-1), attempts=attempts,
+                          next_h=h)

@@ -1,0 +1,79 @@
+"""One object that integrates a closed loop over a decision interval, eager or compiled."""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+from typing import Callable, Literal
+
+import torch
+
+from safe_rl.integration.dopri5 import dopri5_attempt, integrate_dopri5
+from safe_rl.integration.events import IntervalResult
+from safe_rl.integration.rk4 import integrate_rk4, rk4_chunk
+
+Method = Literal["dopri5", "rk4"]
+
+
+@dataclass
+class IntegratorConfig:
+    """How intervals are integrated.
+
+    ``dopri5`` with ``rtol=1e-6, atol=1e-9`` agrees with a tight scipy RK45 solve within a few
+    milliseconds of end-time (see tests); ``rk4`` with 20 substeps is cheaper and within 0.01 s.
+    """
+
+    method: Method = "dopri5"
+    rtol: float = 1e-6
+    atol: float = 1e-9
+    substeps: int = 20  # rk4 only
+    chunk: int = 5  # rk4 only: unrolled steps per (compiled) call
+    compile: bool = False  # torch.compile the inner step (first call compiles, ~10–40 s)
+
+    def validate(self) -> None:
+        """Raise ``ValueError`` naming the first bad field."""
+        if self.method not in ("dopri5", "rk4"):
+            raise ValueError(f"method must be 'dopri5' or 'rk4', got {self.method!r}")
+        for name in ("rtol", "atol"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
+        if self.substeps < 1 or self.chunk < 1 or self.substeps % self.chunk:
+            raise ValueError(f"substeps ({self.substeps}) must be a positive multiple of chunk ({self.chunk})")
+
+
+class Integrator:
+    """Integrates ``ẋ = rhs(x, w)`` over ``duration`` for every lane, locating goal entries.
+
+    Example:
+        >>> import torch
+        >>> from safe_rl.systems import Pendulum
+        >>> from safe_rl.integration import Integrator
+        >>> p = Pendulum()
+        >>> integ = Integrator(p.closed_loop, p.goal_event, 0.25)
+        >>> x = p.start_state(3)
+        >>> integ(x, torch.full((3, 1), 0.225, dtype=torch.float64)).x.shape
+        torch.Size([3, 2])
+    """
+
+    def __init__(self, rhs: Callable, event: Callable | None, duration: float,
+                 config: IntegratorConfig | None = None) -> None:
+        self.config = config or IntegratorConfig()
+        self.config.validate()
+        if not duration > 0:
+            raise ValueError(f"duration must be > 0, got {duration!r}")
+        self.rhs, self.event, self.duration = rhs, event, float(duration)
+        c = self.config
+        if c.method == "rk4":
+            step = functools.partial(rk4_chunk, rhs, event, self.duration / c.substeps, c.chunk)
+        else:
+            step = functools.partial(dopri5_attempt, rhs, event, c.rtol, c.atol)
+        self._step = torch.compile(step, dynamic=False) if c.compile else step
+
+    def __call__(self, x: torch.Tensor, w: torch.Tensor, h0: torch.Tensor | None = None) -> IntervalResult:
+        """Integrate one interval from ``x`` (``(N, n)``) with ``w`` (``(N, p)``) held."""
+        c = self.config
+        if c.method == "rk4":
+            return integrate_rk4(self.rhs, x, w, self.duration, event=self.event, substeps=c.substeps,
+                                 chunk=c.chunk, chunk_fn=self._step)
+        return integrate_dopri5(self.rhs, x, w, self.duration, event=self.event, rtol=c.rtol,
+                                atol=c.atol, h0=h0, attempt_fn=self._step)

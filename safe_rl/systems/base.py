@@ -1,0 +1,147 @@
+"""The abstraction every CLF-constrained system implements.
+
+A system is plain batched maths on tensors (no TorchRL here):
+
+* control-affine dynamics ``ẋ = f(x) + g(x)·u`` with box torque bounds ``low ≤ u ≤ high``;
+* a control Lyapunov function ``L(x)`` with its gradient, and the *safe goal region* (``L ≤ 0``
+  for the pendulum's G2) inside which ``L`` need not descend;
+* a terminal *goal* given by an event function ``goal_event(x)`` (``≤ 0`` inside the goal);
+* a one-parameter family of Lyapunov-descending base controllers ``u = κ(x, w)`` whose
+  parameter ``w ∈ [param_low, param_high]`` is the learning agent's action.
+
+Shapes: ``x`` is ``(..., state_dim)``, ``u`` is ``(..., control_dim)``, ``w`` is ``(..., 1)``;
+scalar functions (``L``, events) return ``(...)``.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+
+import torch
+
+
+class ControlAffineSystem(ABC):
+    """Base class for a control-affine system with a CLF and a base-controller family.
+
+    Subclasses set the class attributes and implement the abstract methods. Everything must
+    be batched over leading dimensions and use only differentiable torch operations where a
+    gradient is meaningful (``lyapunov`` is checked against autograd in the tests).
+    """
+
+    #: names of the state coordinates, e.g. ``("theta", "theta_dot")``
+    state_names: tuple[str, ...] = ()
+    #: number of control inputs
+    control_dim: int = 1
+    #: for each state coordinate, the period if it wraps (angles) or ``None``
+    periods: tuple[float | None, ...] = ()
+    #: time between two decisions of the agent, seconds
+    decision_interval: float = 0.25
+    #: trials longer than this many decisions are truncated
+    max_steps: int = 1000
+
+    @property
+    def state_dim(self) -> int:
+        """Number of state coordinates."""
+        return len(self.state_names)
+
+    # ---- dynamics --------------------------------------------------------------------------
+    @abstractmethod
+    def f(self, x: torch.Tensor) -> torch.Tensor:
+        """Drift ``f(x)``, shape ``(..., state_dim)``."""
+
+    @abstractmethod
+    def g(self, x: torch.Tensor) -> torch.Tensor:
+        """Input matrix ``g(x)``, shape ``(..., state_dim, control_dim)``."""
+
+    def dynamics(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """``ẋ = f(x) + g(x)·u`` for ``u`` of shape ``(..., control_dim)``."""
+        return self.f(x) + (self.g(x) @ u.unsqueeze(-1)).squeeze(-1)
+
+    @property
+    @abstractmethod
+    def control_low(self) -> torch.Tensor:
+        """Lower torque bound, shape ``(control_dim,)``."""
+
+    @property
+    @abstractmethod
+    def control_high(self) -> torch.Tensor:
+        """Upper torque bound, shape ``(control_dim,)``."""
+
+    def clip_control(self, u: torch.Tensor) -> torch.Tensor:
+        """Clip a control into the torque bounds (both sides)."""
+        low = self.control_low.to(u)
+        high = self.control_high.to(u)
+        return torch.minimum(torch.maximum(u, low), high)
+
+    # ---- Lyapunov function and regions --------------------------------------------------------
+    @abstractmethod
+    def lyapunov(self, x: torch.Tensor) -> torch.Tensor:
+        """The control Lyapunov function ``L(x)``, shape ``(...)``."""
+
+    @abstractmethod
+    def lyapunov_grad(self, x: torch.Tensor) -> torch.Tensor:
+        """Analytic ``∂L/∂x``, shape ``(..., state_dim)``."""
+
+    def lie_derivatives(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(L_f L, L_g L)``: shapes ``(...)`` and ``(..., control_dim)``."""
+        grad = self.lyapunov_grad(x)
+        lf = (grad * self.f(x)).sum(-1)
+        lg = (grad.unsqueeze(-2) @ self.g(x)).squeeze(-2)
+        return lf, lg
+
+    def in_safe_region(self, x: torch.Tensor) -> torch.Tensor:
+        """The CLF's goal region, where ``L`` no longer has to descend (``L ≤ 0``)."""
+        return self.lyapunov(x) <= 0
+
+    @abstractmethod
+    def goal_event(self, x: torch.Tensor) -> torch.Tensor:
+        """Terminal-goal event function: ``≤ 0`` inside the goal, shape ``(...)``.
+
+        It must be continuous along trajectories so that the entry time can be located by
+        root finding inside an integration step.
+        """
+
+    # ---- base controllers ---------------------------------------------------------------------
+    @property
+    @abstractmethod
+    def param_low(self) -> float:
+        """Smallest parameter of the controller family the agent may use (> 0)."""
+
+    @property
+    @abstractmethod
+    def param_high(self) -> float:
+        """Largest effective parameter: beyond it the controller does not change."""
+
+    @property
+    def param_fallback(self) -> float:
+        """The parameter used when an agent sends NaN; inside ``[param_low, param_high]``."""
+        return 0.5 * (self.param_low + self.param_high)
+
+    @abstractmethod
+    def controller(self, x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+        """The base controller ``κ(x, w)``, already within the torque bounds.
+
+        ``w`` has shape ``(..., 1)`` and lies in ``[param_low, param_high]``; the result has
+        shape ``(..., control_dim)`` and makes ``L`` descend outside the safe region.
+        """
+
+    # ---- states -------------------------------------------------------------------------------
+    @abstractmethod
+    def start_state(self, batch: int, *, dtype: torch.dtype, device: torch.device | str) -> torch.Tensor:
+        """The state every trial starts from, shape ``(batch, state_dim)``."""
+
+    def wrap(self, x: torch.Tensor) -> torch.Tensor:
+        """Map periodic coordinates into ``[-period/2, period/2)``."""
+        if not any(p is not None for p in self.periods):
+            return x
+        cols = []
+        for i, period in enumerate(self.periods):
+            xi = x[..., i]
+            if period is not None:
+                xi = torch.remainder(xi + 0.5 * period, period) - 0.5 * period
+            cols.append(xi)
+        return torch.stack(cols, -1)
+
+    def closed_loop(self, x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+        """Closed-loop vector field ``f(x) + g(x)·κ(x, w)`` with ``w`` held."""
+        return self.dynamics(x, self.controller(x, w))

@@ -1,0 +1,193 @@
+"""The torque-limited pendulum swing-up of Perkins & Barto (paper Section 3.1–3.2).
+
+``θ̈ = (g/l)·sin θ + u/(m·l²)`` with θ = 0 upright, θ wrapped to ``[-π, π)``, start ``(π, 0)``
+(hanging down, stored as ``(-π, 0)`` after wrapping) and ``|u| ≤ u_max``. With the defaults
+(m = l = g = 1) this is the paper's ``θ̈ = sin θ + u``.
+
+The CLF is ``L = M_top − M`` with the mechanical energy ``M = (g/l)(1 + cos θ) + ½θ̇²``
+(the paper's ``L = 2 − M``), so ``dM/dt = θ̇·u/(m l²)``. The base controller is the Modified
+Energy Ascent law MEA(θ, θ̇, w) of eq. 13–14, clipped to ``[-u_max, u_max]``; inside the safe
+region G2 = {M ≥ M_top} it is replaced by the dissipation law ``u = −k·sgn(θ̇)(M − M_top)``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+
+from safe_rl.systems.base import ControlAffineSystem
+
+THETA = 0
+THETA_DOT = 1
+
+
+@dataclass(frozen=True)
+class PendulumParams:
+    """Physical and controller constants; the defaults are the paper's."""
+
+    mass: float = 1.0
+    length: float = 1.0
+    gravity: float = 1.0
+    #: torque bound, |u| ≤ u_max (paper: 0.225, too little for one swing)
+    u_max: float = 0.225
+    #: MEA's velocity threshold ε̇ (paper: 0.1)
+    eps_dot: float = 0.1
+    #: gain of the dissipation law inside G2 (paper: 100)
+    dissipation_gain: float = 100.0
+    #: G1 = {‖(θ, θ̇)‖₂ ≤ goal_radius} (paper: 0.01)
+    goal_radius: float = 0.01
+    #: smallest controller parameter, as a fraction of u_max (see ``Pendulum.param_low``)
+    param_low_fraction: float = 0.05
+    #: decisions per second is 1 / decision_interval (paper: 4 Hz)
+    decision_interval: float = 0.25
+    #: trial limit in decisions (1600 × 0.25 s = 400 s, see docs in Pendulum)
+    max_steps: int = 1600
+
+    def validate(self) -> None:
+        """Raise ``ValueError`` naming the first impossible value."""
+        for name in ("mass", "length", "gravity", "u_max", "eps_dot", "goal_radius", "decision_interval"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
+        if not 0 < self.param_low_fraction <= 1:
+            raise ValueError(f"param_low_fraction must lie in (0, 1], got {self.param_low_fraction!r}")
+        if self.dissipation_gain < 0:
+            raise ValueError(f"dissipation_gain must be >= 0, got {self.dissipation_gain!r}")
+        if int(self.max_steps) != self.max_steps or self.max_steps < 1:
+            raise ValueError(f"max_steps must be a positive integer, got {self.max_steps!r}")
+        if 2 * self.u_max >= self.mass * self.gravity * self.length:
+            raise ValueError(
+                "u_max must be below half the gravity torque m·g·l so that MEA's arcsin is defined "
+                f"on its whole parameter range, got u_max={self.u_max!r}"
+            )
+
+
+class Pendulum(ControlAffineSystem):
+    """The paper's pendulum with the MEA controller family.
+
+    The agent's parameter ``w`` is the MEA torque level. Its effective range is
+    ``[param_low_fraction·u_max, 2·u_max]``: above ``2·u_max`` even MEA's half-torque branch is
+    capped at ``u_max``, so a larger ``w`` changes nothing; ``w ≤ 0`` would stop or reverse the
+    energy pump. The trial limit (``max_steps``, 400 s by default) lies well beyond the slowest
+    member of the family (``w = 0.05·u_max`` reaches G1 in about 170 s).
+
+    Example:
+        >>> import torch
+        >>> from safe_rl.systems import Pendulum
+        >>> p = Pendulum()
+        >>> x = p.start_state(2, dtype=torch.float64, device="cpu")
+        >>> p.controller(x, torch.full((2, 1), 0.225, dtype=torch.float64)).shape
+        torch.Size([2, 1])
+    """
+
+    state_names = ("theta", "theta_dot")
+    control_dim = 1
+    periods = (2 * math.pi, None)
+
+    def __init__(self, params: PendulumParams | None = None, **overrides: float) -> None:
+        params = params or PendulumParams()
+        if overrides:
+            params = PendulumParams(**{**params.__dict__, **overrides})
+        params.validate()
+        self.params = params
+        self.decision_interval = params.decision_interval
+        self.max_steps = int(params.max_steps)
+        self._a = params.gravity / params.length  # gravity coefficient of sin θ
+        self._b = 1.0 / (params.mass * params.length**2)  # torque to angular acceleration
+        self._gravity_torque = params.mass * params.gravity * params.length
+        self.energy_top = 2.0 * self._a  # M at the upright rest state
+
+    # ---- dynamics -------------------------------------------------------------------------
+    def f(self, x: torch.Tensor) -> torch.Tensor:
+        """Drift ``(θ̇, (g/l) sin θ)``."""
+        return torch.stack((x[..., THETA_DOT], self._a * torch.sin(x[..., THETA])), -1)
+
+    def g(self, x: torch.Tensor) -> torch.Tensor:
+        """Input matrix ``(0, 1/(m l²))ᵀ``."""
+        col = torch.zeros_like(x)
+        col[..., THETA_DOT] = self._b
+        return col.unsqueeze(-1)
+
+    @property
+    def control_low(self) -> torch.Tensor:
+        return torch.tensor([-self.params.u_max], dtype=torch.float64)
+
+    @property
+    def control_high(self) -> torch.Tensor:
+        return torch.tensor([self.params.u_max], dtype=torch.float64)
+
+    # ---- energy, CLF, regions -----------------------------------------------------------------
+    def energy(self, x: torch.Tensor) -> torch.Tensor:
+        """Mechanical energy ``M = (g/l)(1 + cos θ) + ½θ̇²`` (eq. 11)."""
+        return self._a * (1.0 + torch.cos(x[..., THETA])) + 0.5 * x[..., THETA_DOT] ** 2
+
+    def lyapunov(self, x: torch.Tensor) -> torch.Tensor:
+        """``L = M_top − M`` (the paper's ``2 − M``)."""
+        return self.energy_top - self.energy(x)
+
+    def lyapunov_grad(self, x: torch.Tensor) -> torch.Tensor:
+        """``∂L/∂x = ((g/l) sin θ, −θ̇)``."""
+        return torch.stack((self._a * torch.sin(x[..., THETA]), -x[..., THETA_DOT]), -1)
+
+    def goal_event(self, x: torch.Tensor) -> torch.Tensor:
+        """``‖(wrap θ, θ̇)‖² − r²``: ≤ 0 inside G1."""
+        theta = torch.remainder(x[..., THETA] + math.pi, 2 * math.pi) - math.pi
+        return theta**2 + x[..., THETA_DOT] ** 2 - self.params.goal_radius**2
+
+    # ---- the MEA controller family ------------------------------------------------------------
+    @property
+    def param_low(self) -> float:
+        return self.params.param_low_fraction * self.params.u_max
+
+    @property
+    def param_high(self) -> float:
+        return 2.0 * self.params.u_max
+
+    @property
+    def param_fallback(self) -> float:
+        """NaN actions become ``u_max``, Perkins & Barto's standard MEA level."""
+        return self.params.u_max
+
+    def mea(self, theta: torch.Tensor, theta_dot: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+        """MEA(θ, θ̇, w) of eq. 13–14 before clipping; θ must be wrapped to ``[-π, π)``.
+
+        ``w`` is a torque; the switching sets sit where ``w`` balances gravity,
+        ``φ = arcsin(w / (m g l))`` (the paper's ``arcsin w``).
+        """
+        ratio = w / self._gravity_torque
+        phi = torch.asin(ratio)
+        eps = 0.5 * (phi - torch.asin(0.5 * ratio))
+        pi = math.pi
+        # E1 (closed intervals) matters while 0 < θ̇ < ε̇, E2 (half-open) while -ε̇ < θ̇ < 0
+        in_e1 = ((theta - (phi - pi)).abs() <= eps) | ((theta + phi).abs() <= eps)
+        d2a = theta - phi
+        d2b = theta - (pi - phi)
+        in_e2 = ((d2a > -eps) & (d2a <= eps)) | ((d2b > -eps) & (d2b <= eps))
+        slow = theta_dot.abs() < self.params.eps_dot
+        half = slow & (((theta_dot > 0) & in_e1) | ((theta_dot < 0) & in_e2))
+        direction = torch.where(theta_dot == 0, torch.sign(theta), torch.sign(theta_dot))
+        return direction * w * torch.where(half, 0.5, 1.0)
+
+    def controller(self, x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+        """``Γ(MEA(θ, θ̇, w))`` clipped to ``±u_max``, or the dissipation law inside G2."""
+        theta = torch.remainder(x[..., THETA:THETA + 1] + math.pi, 2 * math.pi) - math.pi
+        theta_dot = x[..., THETA_DOT:THETA_DOT + 1]
+        u_max = self.params.u_max
+        excess = self._a * (1.0 + torch.cos(theta)) + 0.5 * theta_dot**2 - self.energy_top
+        pump = self.mea(theta, theta_dot, w)
+        bleed = -self.params.dissipation_gain * torch.sign(theta_dot) * excess
+        return torch.where(excess >= 0, bleed, pump).clamp(-u_max, u_max)
+
+    def closed_loop(self, x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+        """Fast path of ``f + g·κ(x, w)`` for this system."""
+        u = self.controller(x, w)
+        theta_ddot = self._a * torch.sin(x[..., THETA:THETA + 1]) + self._b * u
+        return torch.cat((x[..., THETA_DOT:THETA_DOT + 1], theta_ddot), -1)
+
+    def start_state(self, batch: int, *, dtype: torch.dtype = torch.float64, device: torch.device | str = "cpu") -> torch.Tensor:
+        """Hanging down at rest, ``(π, 0)`` wrapped to ``(-π, 0)``."""
+        x = torch.zeros(batch, 2, dtype=dtype, device=device)
+        x[:, THETA] = -math.pi
+        return x

@@ -1,0 +1,77 @@
+"""Map a discrete action index to a controller parameter from a list (the SARSA experiments)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.utils import NestedKey
+from torchrl.data import Categorical, Composite
+from torchrl.envs.transforms import Transform
+
+
+class DiscreteParameter(Transform):
+    """Turn an index ``k ∈ {0, …, K−1}`` into ``w = values[k]``; composes in front of
+    :class:`~safe_rl.transforms.LyapunovConstraint`.
+
+    ``values`` is a list of ``K`` floats shared by all lanes, or a ``(num_envs, K)`` table with
+    one list per lane (so several SARSA experiments can run as lanes of one env). An index
+    outside ``[0, K)`` becomes NaN, which ``LyapunovConstraint`` then maps to its fallback and
+    counts as a correction: nothing invalid reaches the system.
+
+    Example:
+        >>> import torch
+        >>> from torchrl.envs import Compose, TransformedEnv
+        >>> from safe_rl.envs import CLFEnv
+        >>> from safe_rl.systems import Pendulum
+        >>> from safe_rl.transforms import DiscreteParameter, LyapunovConstraint
+        >>> p = Pendulum()
+        >>> env = TransformedEnv(CLFEnv(p, num_envs=2),
+        ...     Compose(LyapunovConstraint(p), DiscreteParameter([0.1 * 0.225, 0.225])))
+        >>> td = env.reset()
+        >>> td["action"] = torch.tensor([0, 1])
+        >>> env.step(td)["next", "applied_param"].squeeze(-1).tolist()
+        [0.0225, 0.225]
+    """
+
+    def __init__(self, values: Sequence[float] | torch.Tensor, *, action_key: NestedKey = "action") -> None:
+        table = torch.as_tensor(values, dtype=torch.float64)
+        if table.ndim not in (1, 2) or table.shape[-1] < 1:
+            raise ValueError(f"values must have shape (K,) or (num_envs, K) with K >= 1, got {tuple(table.shape)}")
+        if not torch.isfinite(table).all():
+            raise ValueError("values must be finite")
+        super().__init__(in_keys=[], out_keys=[], in_keys_inv=[action_key], out_keys_inv=[action_key])
+        self.action_key = action_key
+        self.register_buffer("values", table)
+
+    @property
+    def num_actions(self) -> int:
+        """``K``, the number of discrete actions."""
+        return self.values.shape[-1]
+
+    def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        index = tensordict.get(self.action_key)
+        if index.dtype.is_floating_point:
+            index = torch.where(torch.isfinite(index), index, -1).long()
+        index = index.reshape(*tensordict.batch_size)
+        valid = (index >= 0) & (index < self.num_actions)
+        table = self.values.to(device=index.device)
+        table = table.expand(*index.shape, self.num_actions) if table.ndim == 1 else table
+        w = table.gather(-1, index.clamp(0, self.num_actions - 1).unsqueeze(-1))
+        w = torch.where(valid.unsqueeze(-1), w, torch.full_like(w, float("nan")))
+        tensordict.set(self.action_key, w)
+        return tensordict
+
+    def transform_input_spec(self, input_spec: Composite) -> Composite:
+        spec = input_spec["full_action_spec", self.action_key]
+        batch = spec.shape[:-1]
+        if self.values.ndim == 2 and self.values.shape[0] != batch.numel():
+            raise ValueError(f"values has {self.values.shape[0]} rows but the env has {batch.numel()} lanes")
+        input_spec["full_action_spec", self.action_key] = Categorical(self.num_actions, batch, dtype=torch.int64,
+                                                                      device=spec.device)
+        return input_spec
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Outside an env the transform maps stored indices to parameters."""
+        return self._inv_call(tensordict)

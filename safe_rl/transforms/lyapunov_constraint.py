@@ -1,0 +1,140 @@
+"""Safety as a composable TorchRL transform: the agent's action becomes a safe CLF parameter.
+
+``LyapunovConstraint`` sits between any agent and a :class:`~safe_rl.envs.CLFEnv`. On the way
+in (``_inv_call``) it maps whatever the agent sends into the base controller family's
+effective range ``[w_min, w_max]`` (NaN → ``system.param_fallback``, ``+inf`` and too-large
+values → ``w_max``, ``−inf``, ``≤ 0`` and too-small values → ``w_min``) and flags the step as
+corrected; the env's integrator then evaluates ``κ(x, w)`` at every stage. On the way out
+(``_step``) it audits the step: ``L(s)``, ``L(s')``, the decrease and a violation flag.
+
+A step violates the constraint when ``L(s') > max(L(s), 0) + tolerance``: outside the CLF's
+goal region (``L ≤ 0``) ``L`` must not rise; inside it, ``L`` may rise up to the region's
+boundary (the pendulum's dissipation law bleeds excess energy there).
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.utils import NestedKey
+from torchrl.data import Categorical, Composite, Unbounded
+from torchrl.envs.transforms import Transform
+
+from safe_rl.systems.base import ControlAffineSystem
+
+#: keys written into every ``next`` tensordict (and at reset)
+AUDIT_KEYS = ("lyapunov_before", "lyapunov", "lyapunov_decrease", "lyapunov_violation",
+              "action_corrected", "applied_param")
+
+
+def sanitize_param(action: torch.Tensor, low: float, high: float, fallback: float):
+    """Map any action into ``[low, high]``; returns ``(w, corrected)``.
+
+    Example:
+        >>> import torch
+        >>> w, c = sanitize_param(torch.tensor([[float("nan")], [-1.0], [0.2], [9.0]]), 0.01, 0.45, 0.225)
+        >>> w.squeeze(-1).tolist(), c.squeeze(-1).tolist()
+        ([0.225, 0.01, 0.2, 0.45], [True, True, False, True])
+    """
+    inside = (action >= low) & (action <= high)  # False for NaN
+    w = torch.where(torch.isnan(action), torch.full_like(action, fallback), action)
+    return w.clamp(low, high), ~inside
+
+
+class LyapunovConstraint(Transform):
+    """Accept any action, apply a Lyapunov-descending one, and audit every step.
+
+    Args:
+        system: the env's system (gives the range, the fallback and ``L``).
+        tolerance: allowed rise of ``L`` per step from integration error (default ``1e-6``;
+            the measured worst case under dopri5 at ``rtol=1e-6`` and rk4 at 20 substeps is
+            several orders of magnitude smaller, see the tests).
+        action_key: the agent's action entry.
+        observation_key: the state entry ``L`` is computed from.
+
+    Example:
+        >>> import torch
+        >>> from torchrl.envs import TransformedEnv
+        >>> from safe_rl.envs import CLFEnv
+        >>> from safe_rl.systems import Pendulum
+        >>> from safe_rl.transforms import LyapunovConstraint
+        >>> p = Pendulum()
+        >>> env = TransformedEnv(CLFEnv(p, num_envs=2), LyapunovConstraint(p))
+        >>> td = env.reset()
+        >>> td["action"] = torch.tensor([[float("nan")], [-3.0]], dtype=torch.float64)
+        >>> out = env.step(td)["next"]
+        >>> out["action_corrected"].squeeze(-1).tolist(), out["lyapunov_violation"].any().item()
+        ([True, True], False)
+    """
+
+    def __init__(self, system: ControlAffineSystem, *, tolerance: float = 1e-6,
+                 action_key: NestedKey = "action", observation_key: NestedKey = "observation") -> None:
+        if not tolerance >= 0:
+            raise ValueError(f"tolerance must be >= 0, got {tolerance!r}")
+        super().__init__(in_keys=[], out_keys=[], in_keys_inv=[action_key], out_keys_inv=[action_key])
+        self.system = system
+        self.tolerance = float(tolerance)
+        self.action_key = action_key
+        self.observation_key = observation_key
+
+    # ---- inverse: agent -> env --------------------------------------------------------------
+    def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action = tensordict.get(self.action_key)
+        s = self.system
+        w, corrected = sanitize_param(action, s.param_low, s.param_high, s.param_fallback)
+        tensordict.set(self.action_key, w)
+        tensordict.set("action_corrected", corrected)
+        return tensordict
+
+    # ---- forward: audit the step ------------------------------------------------------------
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        l_before = self.system.lyapunov(tensordict.get(self.observation_key)).unsqueeze(-1)
+        l_after = self.system.lyapunov(next_tensordict.get(self.observation_key)).unsqueeze(-1)
+        violation = l_after > torch.clamp_min(l_before, 0.0) + self.tolerance
+        corrected = tensordict.get("action_corrected", None)
+        if corrected is None:  # the inverse did not run (e.g. a replay of stored steps)
+            corrected = torch.zeros_like(violation)
+        next_tensordict.update({
+            "lyapunov_before": l_before, "lyapunov": l_after, "lyapunov_decrease": l_before - l_after,
+            "lyapunov_violation": violation, "action_corrected": corrected,
+            "applied_param": tensordict.get(self.action_key),
+        })
+        return next_tensordict
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        lyap = self.system.lyapunov(tensordict_reset.get(self.observation_key)).unsqueeze(-1)
+        false = torch.zeros_like(lyap, dtype=torch.bool)
+        tensordict_reset.update({
+            "lyapunov_before": lyap, "lyapunov": lyap, "lyapunov_decrease": torch.zeros_like(lyap),
+            "lyapunov_violation": false, "action_corrected": false.clone(),
+            "applied_param": torch.zeros_like(lyap),
+        })
+        return tensordict_reset
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Outside an env (e.g. on stored data) the transform only sanitizes the action."""
+        if self.action_key in tensordict.keys(include_nested=True):
+            return self._inv_call(tensordict)
+        return tensordict
+
+    # ---- specs ------------------------------------------------------------------------------
+    def transform_input_spec(self, input_spec: Composite) -> Composite:
+        spec = input_spec["full_action_spec", self.action_key]
+        input_spec["full_action_spec", self.action_key] = Unbounded(spec.shape, dtype=spec.dtype,
+                                                                    device=spec.device)
+        return input_spec
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        obs = observation_spec[self.observation_key]
+        shape = (*obs.shape[:-1], 1)
+        dev, dt = obs.device, obs.dtype
+        for key in ("lyapunov_before", "lyapunov", "lyapunov_decrease", "applied_param"):
+            observation_spec[key] = Unbounded(shape, dtype=dt, device=dev)
+        for key in ("lyapunov_violation", "action_corrected"):
+            observation_spec[key] = Categorical(2, shape, dtype=torch.bool, device=dev)
+        return observation_spec
+
+    def __repr__(self) -> str:
+        s = self.system
+        return (f"{type(self).__name__}(range=[{s.param_low:.4g}, {s.param_high:.4g}], "
+                f"fallback={s.param_fallback:.4g}, tolerance={self.tolerance:g})")
