@@ -43,7 +43,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--integrator", default="dopri5", choices=("dopri5", "rk4"))
     ev.add_argument("--rtol", type=float, default=1e-6, help="dopri5 relative tolerance")
     ev.add_argument("--atol", type=float, default=1e-9, help="dopri5 absolute tolerance")
-    ev.add_argument("--substeps", type=int, default=20, help="rk4 steps per decision interval")
+    ev.add_argument("--substeps", type=int, default=40, help="rk4 steps per decision interval")
     ev.add_argument("--json", action="store_true", help="print one JSON object")
     ev.add_argument("--plot", metavar="PNG", help="write θ(t), θ̇(t), u(t), L(t) to this file")
     ev.set_defaults(func=_evaluate)

@@ -28,12 +28,25 @@ def wrap(theta: float) -> float:
     return (theta + math.pi) % (2 * math.pi) - math.pi
 
 
-def mea_torque(theta: float, theta_dot: float, w: float, u_max: float = U_MAX) -> float:
-    """The paper's feedback law for one state: MEA (eq. 13–14) or dissipation inside G2."""
+def feedback(theta: float, theta_dot: float, w: float, u_max: float = U_MAX, taper: bool = True) -> float:
+    """The feedback law for one state: MEA, or the dissipation law inside G2.
+
+    With ``taper`` the pump is capped by the dissipation law just below G2 as well
+    (``|u| ≤ k·(2 − M)``), which makes the law continuous at ``M = 2``.
+    """
     theta = wrap(theta)
     energy = 1.0 + math.cos(theta) + 0.5 * theta_dot**2
     if energy >= 2.0:
         return float(np.clip(-GAIN * np.sign(theta_dot) * (energy - 2.0), -u_max, u_max))
+    u = mea_torque(theta, theta_dot, w, u_max)
+    if taper:
+        u = math.copysign(min(abs(u), GAIN * (2.0 - energy)), u)
+    return u
+
+
+def mea_torque(theta: float, theta_dot: float, w: float, u_max: float = U_MAX) -> float:
+    """MEA (eq. 13–14) for one state, clipped to ``±u_max``."""
+    theta = wrap(theta)
     if theta_dot == 0.0:
         return float(np.clip(np.sign(theta) * w, -u_max, u_max))
     phi = math.asin(w)
@@ -48,12 +61,12 @@ def mea_torque(theta: float, theta_dot: float, w: float, u_max: float = U_MAX) -
     return float(np.clip(np.sign(theta_dot) * w * scale, -u_max, u_max))
 
 
-def closed_loop(_t: float, y: np.ndarray, w: float) -> list[float]:
+def closed_loop(_t: float, y: np.ndarray, w: float, taper: bool = True) -> list[float]:
     """``(θ̇, sin θ + u)`` with ``u`` the feedback law at this state."""
-    return [y[1], math.sin(y[0]) + mea_torque(y[0], y[1], w)]
+    return [y[1], math.sin(y[0]) + feedback(y[0], y[1], w, taper=taper)]
 
 
-def _goal(_t: float, y: np.ndarray, _w: float) -> float:
+def _goal(_t: float, y: np.ndarray, *_args) -> float:
     return wrap(y[0]) ** 2 + y[1] ** 2 - GOAL_RADIUS**2
 
 
@@ -71,9 +84,10 @@ def integrate_interval(y0: np.ndarray, w: float, duration: float = 0.25, *, rtol
     return sol.y[:, -1], None
 
 
-def constant_w_end_time(w: float, *, t_max: float = 1000.0, rtol: float = 1e-10, atol: float = 1e-12) -> float:
+def constant_w_end_time(w: float, *, t_max: float = 1000.0, rtol: float = 1e-10, atol: float = 1e-12,
+                        taper: bool = True) -> float:
     """End-time of the constant-``w`` closed loop from ``(π, 0)``, integrated in one go."""
-    sol = solve_ivp(closed_loop, (0.0, t_max), [-math.pi, 0.0], method="RK45", args=(w,),
+    sol = solve_ivp(closed_loop, (0.0, t_max), [-math.pi, 0.0], method="RK45", args=(w, taper),
                     events=_goal, rtol=rtol, atol=atol)
     if not sol.t_events[0].size:
         return math.inf

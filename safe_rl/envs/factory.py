@@ -16,7 +16,7 @@ from safe_rl.transforms import DiscreteParameter, LyapunovConstraint
 
 def make_env(system: str | ControlAffineSystem = "pendulum", num_envs: int = 1, *,
              integrator: IntegratorConfig | dict | None = None, device: torch.device | str = "cpu",
-             discrete_values: Sequence[float] | torch.Tensor | None = None, tolerance: float = 1e-6,
+             discrete_values: Sequence[float] | torch.Tensor | None = None, tolerance: float = 5e-5,
              max_steps: int | None = None, **system_kwargs) -> TransformedEnv:
     """Build the CLF-constrained env: ``CLFEnv`` + ``LyapunovConstraint`` (+ ``DiscreteParameter``).
 

@@ -11,7 +11,7 @@ from typing import Callable
 
 import torch
 
-from safe_rl.integration.events import IntervalResult, first_crossing
+from safe_rl.integration.events import IntervalResult, detect_entry, first_crossing
 
 Rhs = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 
@@ -34,9 +34,9 @@ MAX_FACTOR = 5.0
 def dopri5_attempt(rhs: Rhs, event: Callable | None, rtol: float, atol: float, x, k1, w, h, g0):
     """One trial step of size ``h`` (``(N, 1)``) from ``x`` with ``k1 = rhs(x, w)``.
 
-    Returns ``(x_new, k7, error_norm, inside, s_hit, x_at)``: the 5th-order solution, the
-    vector field there (first stage of the next step), the scaled RMS error (``≤ 1`` accepts),
-    and the goal-entry data of ``first_crossing`` (all ``False`` without an event).
+    Returns ``(x_new, k7, error_norm, inside)``: the 5th-order solution, the vector field there
+    (first stage of the next step), the scaled RMS error (``≤ 1`` accepts) and whether the step
+    enters the goal (``detect_entry``; all ``False`` without an event).
     """
     ks = [k1]
     for row in _A:
@@ -49,10 +49,8 @@ def dopri5_attempt(rhs: Rhs, event: Callable | None, rtol: float, atol: float, x
     scale = atol + rtol * torch.maximum(x.abs(), x_new.abs())
     error_norm = (err / scale).pow(2).mean(-1, keepdim=True).sqrt()  # (N, 1)
     if event is None:
-        no = torch.zeros_like(h, dtype=torch.bool)
-        return x_new, k7, error_norm, no, torch.ones_like(h), x_new
-    inside, s_hit, x_at = first_crossing(event, x, k1, x_new, k7, h, g0)
-    return x_new, k7, error_norm, inside, s_hit, x_at
+        return x_new, k7, error_norm, torch.zeros_like(h, dtype=torch.bool)
+    return x_new, k7, error_norm, detect_entry(event, x, k1, x_new, k7, h, g0)
 
 
 def integrate_dopri5(rhs: Rhs, x0: torch.Tensor, w: torch.Tensor, duration: float, *,
@@ -88,12 +86,14 @@ def integrate_dopri5(rhs: Rhs, x0: torch.Tensor, w: torch.Tensor, duration: floa
             raise RuntimeError(f"dopri5: more than {max_attempts} step attempts in one interval; "
                                "the step size collapsed (is the vector field finite?)")
         h_try = torch.minimum(h, duration - t).clamp_min(1e-12)
-        x_new, k7, err, inside, s_hit, x_at = fn(x, k1, w, h_try, g0)
+        x_new, k7, err, inside = fn(x, k1, w, h_try, g0)
         accept = active & (err <= 1.0)
         new = accept & inside
-        x_hit = torch.where(new, x_at, x_hit)
-        t_hit = torch.where(new, t + s_hit * h_try, t_hit)
-        hit = hit | new
+        if bool(new.any()):  # refine only in the rare steps that enter the goal
+            _, s_hit, x_at = first_crossing(event, x, k1, x_new, k7, h_try, g0)
+            x_hit = torch.where(new, x_at, x_hit)
+            t_hit = torch.where(new, t + s_hit * h_try, t_hit)
+            hit = hit | new
         x = torch.where(accept, x_new, x)
         k1 = torch.where(accept, k7, k1)
         t = torch.where(accept, t + h_try, t)

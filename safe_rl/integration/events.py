@@ -3,7 +3,7 @@
 Within a step from ``(x0, f0)`` to ``(x1, f1)`` of size ``h`` the trajectory is approximated by
 its cubic Hermite interpolant (third-order accurate). The goal event ``g`` is sampled at the
 step's middle and end, so a trajectory that grazes the goal inside a step is caught too; the
-first sign change is then refined by Illinois (modified regula falsi) iterations on the
+first sign change is then refined by bisection followed by false-position steps on the
 interpolant. Everything is branch-free over lanes, so it can run inside ``torch.compile``.
 """
 
@@ -14,8 +14,9 @@ from typing import Callable
 
 import torch
 
-#: Illinois iterations after the secant start; each adds several correct digits
-REFINE_ITERATIONS = 4
+#: bisections of the bracket, then false-position steps on the (nearly linear) remainder
+BISECTIONS = 10
+SECANTS = 4
 
 
 @dataclass
@@ -35,6 +36,12 @@ def hermite(x0, f0, x1, f1, h, s):
     s3 = s2 * s
     return ((2 * s3 - 3 * s2 + 1) * x0 + (s3 - 2 * s2 + s) * h * f0
             + (3 * s2 - 2 * s3) * x1 + (s3 - s2) * h * f1)
+
+
+def detect_entry(event: Callable, x0, f0, x1, f1, h, g0):
+    """Cheap test: ``(N, 1)`` bool, the step enters the goal at its middle, end or start."""
+    g_mid = event(hermite(x0, f0, x1, f1, h, torch.full_like(h, 0.5))).unsqueeze(-1)
+    return (g_mid <= 0) | (event(x1).unsqueeze(-1) <= 0) | (g0 <= 0)
 
 
 def first_crossing(event: Callable, x0, f0, x1, f1, h, g0):
@@ -60,14 +67,15 @@ def first_crossing(event: Callable, x0, f0, x1, f1, h, g0):
     b = torch.where(in_first, half, torch.ones_like(h))
     ga = torch.where(in_first, g0, g_mid)
     gb = torch.where(in_first, g_mid, g_end)
-    for _ in range(REFINE_ITERATIONS):
-        denom = ga - gb
-        s = torch.where(denom.abs() > 0, a + (b - a) * ga / torch.where(denom == 0, 1.0, denom), 0.5 * (a + b))
-        s = s.clamp(0.0, 1.0)
+    for i in range(BISECTIONS + SECANTS):
+        if i < BISECTIONS:
+            s = 0.5 * (a + b)
+        else:  # false position on the (now nearly linear) bracket
+            denom = torch.where(ga - gb == 0, torch.ones_like(ga), ga - gb)
+            s = (a + (b - a) * ga / denom).clamp(0.0, 1.0)
         gs = event(hermite(x0, f0, x1, f1, h, s)).unsqueeze(-1)
-        go_left = gs <= 0  # root in [a, s]
-        # Illinois: halve the retained end's value to avoid one-sided convergence
-        ga, gb = torch.where(go_left, 0.5 * ga, gs), torch.where(go_left, gs, 0.5 * gb)
-        a, b = torch.where(go_left, a, s), torch.where(go_left, s, b)
+        left = gs <= 0  # the root lies in [a, s]
+        a, ga = torch.where(left, a, s), torch.where(left, ga, gs)
+        b, gb = torch.where(left, s, b), torch.where(left, gs, gb)
     s_hit = torch.where(g0 <= 0, torch.zeros_like(h), b)
     return inside, s_hit, hermite(x0, f0, x1, f1, h, s_hit)

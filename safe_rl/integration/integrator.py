@@ -19,14 +19,16 @@ Method = Literal["dopri5", "rk4"]
 class IntegratorConfig:
     """How intervals are integrated.
 
-    ``dopri5`` with ``rtol=1e-6, atol=1e-9`` agrees with a tight scipy RK45 solve within a few
-    milliseconds of end-time (see tests); ``rk4`` with 20 substeps is cheaper and within 0.01 s.
+    ``dopri5`` with ``rtol=1e-6, atol=1e-9`` agrees with a tight scipy RK45 solve within about
+    a millisecond of end-time (see tests). ``rk4`` is the fixed-cost alternative; its step must
+    stay inside RK4's stability limit for the pendulum's dissipation law, whose rate near the
+    separatrix is ``k·θ̇² ≤ 100·4``: ``h ≤ 2.78/400`` s, hence 40 substeps of 0.25 s.
     """
 
     method: Method = "dopri5"
     rtol: float = 1e-6
     atol: float = 1e-9
-    substeps: int = 20  # rk4 only
+    substeps: int = 40  # rk4 only
     chunk: int = 5  # rk4 only: unrolled steps per (compiled) call
     compile: bool = False  # torch.compile the inner step (first call compiles, ~10–40 s)
 

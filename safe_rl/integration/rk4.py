@@ -41,7 +41,7 @@ def rk4_chunk(rhs: Rhs, event: Callable | None, h: float, steps: int, x, k1, w, 
 
 
 def integrate_rk4(rhs: Rhs, x0: torch.Tensor, w: torch.Tensor, duration: float, *,
-                  event: Callable | None = None, substeps: int = 20, chunk: int = 5,
+                  event: Callable | None = None, substeps: int = 40, chunk: int = 5,
                   chunk_fn: Callable | None = None) -> IntervalResult:
     """Integrate every lane of ``x0`` over ``[0, duration]`` with ``w`` held.
 

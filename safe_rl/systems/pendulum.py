@@ -36,6 +36,10 @@ class PendulumParams:
     eps_dot: float = 0.1
     #: gain of the dissipation law inside G2 (paper: 100)
     dissipation_gain: float = 100.0
+    #: taper MEA's pump to zero over the last ``|u|/k`` of energy below M_top, which makes the
+    #: feedback continuous across G2's boundary (see ``Pendulum.controller``); False is the
+    #: paper's law with its switch exactly at M = M_top
+    taper: bool = True
     #: G1 = {‖(θ, θ̇)‖₂ ≤ goal_radius} (paper: 0.01)
     goal_radius: float = 0.01
     #: smallest controller parameter, as a fraction of u_max (see ``Pendulum.param_low``)
@@ -171,13 +175,27 @@ class Pendulum(ControlAffineSystem):
         return direction * w * torch.where(half, 0.5, 1.0)
 
     def controller(self, x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
-        """``Γ(MEA(θ, θ̇, w))`` clipped to ``±u_max``, or the dissipation law inside G2."""
+        """``Γ(MEA(θ, θ̇, w))`` clipped to ``±u_max``, or the dissipation law inside G2.
+
+        Inside G2 (``M ≥ M_top``) the paper applies ``u = −k·sgn(θ̇)(M − M_top)``, clipped.
+        With ``taper`` (the default) the same law also caps the pump just below G2:
+        ``u = sgn(θ̇)·min(|MEA|, k·(M_top − M))``, so the torque falls continuously to 0 at
+        ``M_top`` instead of jumping from ``w`` to 0. Energy still rises strictly
+        (``dM/dt = |θ̇|·|u| ≥ 0``) and the end-time changes by well under a millisecond
+        (measured in the tests), but an adaptive integrator no longer has to resolve
+        thousands of switches while the state slides along ``M = M_top``.
+        """
         theta = torch.remainder(x[..., THETA:THETA + 1] + math.pi, 2 * math.pi) - math.pi
         theta_dot = x[..., THETA_DOT:THETA_DOT + 1]
         u_max = self.params.u_max
         excess = self._a * (1.0 + torch.cos(theta)) + 0.5 * theta_dot**2 - self.energy_top
-        pump = self.mea(theta, theta_dot, w)
-        bleed = -self.params.dissipation_gain * torch.sign(theta_dot) * excess
+        pump = self.mea(theta, theta_dot, w).clamp(-u_max, u_max)
+        k = self.params.dissipation_gain
+        if self.params.taper:
+            level = torch.minimum(-k * excess, pump.abs()).clamp_min(-u_max)
+            direction = torch.where(theta_dot == 0, torch.sign(pump), torch.sign(theta_dot))
+            return direction * level
+        bleed = -k * torch.sign(theta_dot) * excess
         return torch.where(excess >= 0, bleed, pump).clamp(-u_max, u_max)
 
     def closed_loop(self, x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:

@@ -46,9 +46,10 @@ class LyapunovConstraint(Transform):
 
     Args:
         system: the env's system (gives the range, the fallback and ``L``).
-        tolerance: allowed rise of ``L`` per step from integration error (default ``1e-6``;
-            the measured worst case under dopri5 at ``rtol=1e-6`` and rk4 at 20 substeps is
-            several orders of magnitude smaller, see the tests).
+        tolerance: allowed rise of ``L`` per step from integration error (default ``5e-5``).
+            The worst rise measured from states straddling the pendulum's separatrix, where the
+            stiff dissipation law acts, is about ``5e-6`` under dopri5 (``rtol=1e-6``) and rk4
+            with 40 substeps; rk4 with 20 substeps is unstable there and is flagged (tests).
         action_key: the agent's action entry.
         observation_key: the state entry ``L`` is computed from.
 
@@ -67,7 +68,7 @@ class LyapunovConstraint(Transform):
         ([True, True], False)
     """
 
-    def __init__(self, system: ControlAffineSystem, *, tolerance: float = 1e-6,
+    def __init__(self, system: ControlAffineSystem, *, tolerance: float = 5e-5,
                  action_key: NestedKey = "action", observation_key: NestedKey = "observation") -> None:
         if not tolerance >= 0:
             raise ValueError(f"tolerance must be >= 0, got {tolerance!r}")

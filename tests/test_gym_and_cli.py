@@ -1,0 +1,61 @@
+"""The gymnasium adapter and the ``safe-rl`` command line."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import safe_rl  # noqa: F401  (registers safe_rl/Pendulum-v0)
+from safe_rl import reference
+from safe_rl.cli import main
+
+
+def test_gym_env_passes_the_checker():
+    env = gym.make("safe_rl/Pendulum-v0")
+    check_env(env.unwrapped, skip_render_check=True)
+
+
+def test_gym_env_sanitizes_and_reports():
+    env = gym.make("safe_rl/Pendulum-v0").unwrapped
+    obs, info = env.reset(seed=1)
+    assert np.allclose(obs, [-math.pi, 0.0]) and info["time"] == 0.0
+    obs, reward, terminated, truncated, info = env.step(np.array([math.nan]))
+    assert reward == -1.0 and not terminated and not truncated
+    assert info["action_corrected"] and not info["lyapunov_violation"]
+    assert info["time"] == pytest.approx(0.25)
+
+
+def test_evaluate_json_matches_scipy(capsys):
+    assert main(["evaluate", "--system", "pendulum", "--w", "0.225", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    expected = reference.constant_w_end_time(0.225, rtol=1e-9, atol=1e-11)
+    assert abs(out["end_time"] - expected) < 0.01
+    assert out["violations"] == 0 and out["corrections"] == 0
+    assert out["steps"] == math.ceil(out["end_time"] / 0.25)
+    assert out["min_lyapunov"] <= 1e-3
+
+
+def test_evaluate_text_and_plot(tmp_path, capsys):
+    png = tmp_path / "rollout.png"
+    assert main(["evaluate", "--w", "1e9", "--plot", str(png), "--integrator", "rk4"]) == 0
+    text = capsys.readouterr().out
+    assert "end_time" in text and "corrections   " in text
+    assert png.stat().st_size > 10_000 and png.read_bytes()[:4] == b"\x89PNG"
+
+
+def test_console_script_help_and_bad_input():
+    ok = subprocess.run([sys.executable, "-m", "safe_rl.cli", "--help"], capture_output=True, text=True)
+    assert ok.returncode == 0 and "evaluate" in ok.stdout
+    bad = subprocess.run([sys.executable, "-m", "safe_rl.cli", "evaluate", "--w", "abc"], capture_output=True,
+                         text=True)
+    assert bad.returncode == 2 and "invalid float value" in bad.stderr
+    bad = subprocess.run([sys.executable, "-m", "safe_rl.cli", "evaluate", "--w", "0.2", "--substeps", "7"],
+                         capture_output=True, text=True)
+    assert bad.returncode == 2 and "substeps" in bad.stderr and "Traceback" not in bad.stderr

@@ -1,0 +1,123 @@
+"""The batched integrators against scipy's RK45, closed forms and themselves."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from scipy.integrate import solve_ivp
+
+from safe_rl import reference
+from safe_rl.integration import Integrator, integrate_dopri5, integrate_rk4
+from safe_rl.integration.integrator import IntegratorConfig
+from safe_rl.systems import Pendulum
+
+U_MAX = 0.225
+FRACTIONS = (0.1, 0.5, 0.9, 1.0, 2.0)
+
+
+@pytest.fixture(scope="module")
+def scipy_end_times():
+    """Tight scipy RK45 solves of the same closed loop, integrated in one go."""
+    return [reference.constant_w_end_time(f * U_MAX, rtol=1e-9, atol=1e-11) for f in FRACTIONS]
+
+
+def _batched_end_times(config: IntegratorConfig) -> list[float]:
+    p = Pendulum()
+    integ = Integrator(p.closed_loop, p.goal_event, 0.25, config)
+    n = len(FRACTIONS)
+    w = torch.tensor(FRACTIONS, dtype=torch.float64).unsqueeze(-1) * U_MAX
+    x = p.start_state(n)
+    end = torch.full((n,), math.nan, dtype=torch.float64)
+    t = 0.0
+    while torch.isnan(end).any():
+        assert t < 400, "a lane did not reach the goal"
+        r = integ(x, w)
+        end = torch.where(torch.isnan(end) & r.hit, t + r.hit_time, end)
+        x = torch.where(torch.isnan(end).unsqueeze(-1), p.wrap(r.x), p.start_state(n))  # park finished lanes
+        t += 0.25
+    return end.tolist()
+
+
+@pytest.mark.parametrize("config", [IntegratorConfig(), IntegratorConfig(method="rk4")],
+                         ids=["dopri5", "rk4"])
+def test_end_times_agree_with_scipy(config, scipy_end_times):
+    ours = _batched_end_times(config)
+    for f, a, b in zip(FRACTIONS, ours, scipy_end_times):
+        assert abs(a - b) < 0.01, f"w = {f}·u_max: ours {a:.5f} s, scipy {b:.5f} s"
+
+
+def test_one_interval_matches_scipy_states():
+    """Every lane's state after one held-w interval equals a tight scipy solve."""
+    p = Pendulum()
+    rng = np.random.default_rng(1)
+    x0 = np.column_stack([rng.uniform(-math.pi, math.pi, 16), rng.uniform(-1.5, 1.5, 16)])
+    ws = rng.uniform(0.05 * U_MAX, 2 * U_MAX, 16)
+    r = Integrator(p.closed_loop, None, 0.25)(torch.tensor(x0), torch.tensor(ws).unsqueeze(-1))
+    for i in range(16):
+        sol = solve_ivp(reference.closed_loop, (0, 0.25), x0[i], args=(ws[i],), rtol=1e-11, atol=1e-12)
+        assert np.allclose(r.x[i].numpy(), sol.y[:, -1], atol=1e-5)
+
+
+def test_dopri5_on_a_closed_form():
+    """Harmonic oscillator: x(t) = cos t, to the tolerance asked for."""
+    rhs = lambda x, w: torch.stack((x[:, 1], -w[:, 0] * x[:, 0]), -1)  # noqa: E731
+    x0 = torch.tensor([[1.0, 0.0], [1.0, 0.0]], dtype=torch.float64)
+    w = torch.tensor([[1.0], [4.0]], dtype=torch.float64)
+    r = integrate_dopri5(rhs, x0, w, 2.0, rtol=1e-9, atol=1e-12)
+    assert r.x[0, 0].item() == pytest.approx(math.cos(2.0), abs=1e-8)
+    assert r.x[1, 0].item() == pytest.approx(math.cos(4.0), abs=1e-8)
+    r4 = integrate_rk4(rhs, x0, w, 2.0, substeps=200, chunk=5)
+    assert r4.x[0, 0].item() == pytest.approx(math.cos(2.0), abs=1e-9)
+
+
+def test_event_located_inside_a_step():
+    """Constant velocity toward the origin: the entry time is known exactly."""
+    rhs = lambda x, w: w.expand_as(x)  # noqa: E731
+    event = lambda x: x[:, 0] ** 2 - 0.25  # inside |x| ≤ 0.5  # noqa: E731
+    x0 = torch.tensor([[1.0], [3.0], [-0.2]], dtype=torch.float64)
+    w = torch.tensor([[-1.0], [-1.0], [0.0]], dtype=torch.float64)
+    for r in (integrate_dopri5(rhs, x0, w, 1.0, event=event),
+              integrate_rk4(rhs, x0, w, 1.0, event=event, substeps=5, chunk=5)):
+        assert r.hit.tolist() == [True, False, True]
+        assert r.hit_time[0].item() == pytest.approx(0.5, abs=1e-10)
+        assert r.hit_time[2].item() == 0.0  # already inside at the start
+        assert r.x[0, 0].item() == pytest.approx(0.5, abs=1e-10)
+
+
+def test_batched_equals_one_lane_at_a_time():
+    p = Pendulum()
+    torch.manual_seed(3)
+    x = torch.stack([torch.rand(6) * 2 * math.pi - math.pi, torch.rand(6) * 2 - 1], -1).double()
+    w = (torch.rand(6, 1) * 0.4 + 0.02).double()
+    for config in (IntegratorConfig(method="rk4"), IntegratorConfig()):
+        integ = Integrator(p.closed_loop, p.goal_event, 0.25, config)
+        batched = integ(x, w)
+        for i in range(6):
+            single = integ(x[i:i + 1], w[i:i + 1])
+            # rk4 is lane-wise identical; dopri5's lanes choose their own steps and agree to tolerance
+            tol = 0.0 if config.method == "rk4" else 1e-12
+            assert torch.allclose(batched.x[i], single.x[0], atol=tol, rtol=0)
+
+
+@pytest.mark.parametrize("kwargs, name", [({"method": "euler"}, "method"), ({"rtol": 0.0}, "rtol"),
+                                          ({"substeps": 7, "chunk": 5}, "substeps")])
+def test_bad_integrator_config(kwargs, name):
+    with pytest.raises(ValueError, match=name):
+        IntegratorConfig(**kwargs).validate()
+
+
+def test_bad_duration():
+    p = Pendulum()
+    with pytest.raises(ValueError, match="duration"):
+        Integrator(p.closed_loop, None, 0.0)
+
+
+def test_taper_changes_end_times_by_milliseconds_only():
+    """The tapered law (default) against the paper's hard switch at M = 2, tight scipy solves."""
+    for f in (0.5, 1.0):
+        hard = reference.constant_w_end_time(f * U_MAX, rtol=1e-9, atol=1e-11, taper=False)
+        soft = reference.constant_w_end_time(f * U_MAX, rtol=1e-9, atol=1e-11, taper=True)
+        assert abs(hard - soft) < 0.005
