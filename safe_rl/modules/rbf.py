@@ -1,0 +1,119 @@
+"""Radial-basis-function networks on a grid (paper eq. 17–18), as an ``nn.Module``.
+
+Units sit on the Cartesian product of per-dimension centre grids; a unit's activation is the
+product of one Gaussian per dimension, ``ρ = Π_j exp(−(x_j − c_j)² / σ_j)``, so the
+``Π_j n_j`` activations are an outer product of ``Σ_j n_j`` exponentials. Periodic dimensions
+(angles) measure the distance the short way round. The output is linear in the weights:
+``f(x) = W · φ(x)``, with one weight tensor per output (e.g. one per discrete action).
+
+With ``num_lanes=L`` the module holds ``L`` independent weight sets and expects inputs with a
+leading lane dimension of size ``L`` (lane ``i`` uses weights ``i``): ``L`` runs train as lanes
+of one batched env. Without it, it is one ordinary network on inputs of any batch shape.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+from torch import nn
+
+#: exponents beyond this are flushed to exactly zero (avoids slow denormal floats)
+_FLUSH = 600.0
+
+
+class RBFNetwork(nn.Module):
+    """A grid of Gaussian units with a linear read-out.
+
+    Args:
+        low, high: per-dimension range of the centres. For a periodic dimension pass the
+            period's ends (e.g. ``-π, π``): its ``n`` centres are spaced ``(high − low)/n`` apart
+            around the circle; otherwise ``n`` centres span ``[low, high]`` inclusively.
+        num_centers: centres per dimension.
+        periods: per dimension, the period or ``None``.
+        width_scale: ``σ_j = (width_scale·Δ_j)²`` in eq. 18, with ``Δ_j`` the centre spacing.
+        num_outputs: number of linear outputs.
+        num_lanes: if given, hold that many independent weight sets (leading lane dimension).
+        normalize: divide the activations by their sum (a normalized RBF network).
+        init: initial value of every weight.
+
+    Example:
+        >>> import math, torch
+        >>> from safe_rl.modules import RBFNetwork
+        >>> net = RBFNetwork(low=[-math.pi, -3], high=[math.pi, 3], num_centers=[34, 31],
+        ...                  periods=[2 * math.pi, None])
+        >>> net.num_units
+        1054
+        >>> net(torch.zeros(5, 2, dtype=torch.float64)).shape
+        torch.Size([5, 1])
+    """
+
+    def __init__(self, low: Sequence[float], high: Sequence[float], num_centers: Sequence[int],
+                 periods: Sequence[float | None] | None = None, *, width_scale: float = 1.0,
+                 num_outputs: int = 1, num_lanes: int | None = None, normalize: bool = False,
+                 init: float = 0.0, dtype: torch.dtype = torch.float64,
+                 device: torch.device | str | None = None) -> None:
+        super().__init__()
+        dims = len(num_centers)
+        periods = list(periods) if periods is not None else [None] * dims
+        if not (len(low) == len(high) == dims == len(periods)) or dims == 0:
+            raise ValueError("low, high, num_centers and periods must have one entry per input dimension")
+        if any(int(n) != n or n < 1 for n in num_centers):
+            raise ValueError(f"num_centers must be positive integers, got {list(num_centers)}")
+        if any(not h > l for l, h in zip(low, high)):
+            raise ValueError(f"high must exceed low in every dimension, got low={list(low)}, high={list(high)}")
+        if not width_scale > 0:
+            raise ValueError(f"width_scale must be > 0, got {width_scale!r}")
+        if num_outputs < 1:
+            raise ValueError(f"num_outputs must be >= 1, got {num_outputs!r}")
+        if num_lanes is not None and num_lanes < 1:
+            raise ValueError(f"num_lanes must be >= 1, got {num_lanes!r}")
+        self.num_centers = [int(n) for n in num_centers]
+        self.periods = periods
+        self.num_outputs = num_outputs
+        self.num_lanes = num_lanes
+        self.normalize = normalize
+        for j, (lo, hi, n, period) in enumerate(zip(low, high, self.num_centers, periods)):
+            if period is not None:
+                spacing = (hi - lo) / n
+                c = lo + spacing * torch.arange(n, dtype=dtype)
+            else:
+                spacing = (hi - lo) / max(n - 1, 1)
+                c = torch.linspace(lo, hi, n, dtype=dtype)
+            self.register_buffer(f"centers_{j}", c.to(device))
+            self.register_buffer(f"inv_width_{j}", torch.tensor(1.0 / (width_scale * spacing) ** 2, dtype=dtype,
+                                                                device=device))
+        shape = (num_outputs, self.num_units) if num_lanes is None else (num_lanes, num_outputs, self.num_units)
+        self.weight = nn.Parameter(torch.full(shape, float(init), dtype=dtype, device=device))
+
+    @property
+    def num_units(self) -> int:
+        """Number of Gaussian units, ``Π_j n_j``."""
+        return math.prod(self.num_centers)
+
+    def features(self, x: torch.Tensor) -> torch.Tensor:
+        """Activations ``φ(x)``, shape ``(..., num_units)`` (row-major over the grid)."""
+        phi = None
+        for j, period in enumerate(self.periods):
+            d = x[..., j:j + 1] - getattr(self, f"centers_{j}")  # (..., n_j)
+            if period is not None:
+                d = torch.remainder(d + 0.5 * period, period) - 0.5 * period
+            arg = d * d * getattr(self, f"inv_width_{j}")
+            g = torch.where(arg > _FLUSH, torch.zeros_like(arg), torch.exp(-arg))
+            phi = g if phi is None else (phi.unsqueeze(-1) * g.unsqueeze(-2)).flatten(-2)
+        if self.normalize:
+            phi = phi / phi.sum(-1, keepdim=True).clamp_min(1e-300)
+        return phi
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Outputs ``(..., num_outputs)``."""
+        return self.readout(self.features(x))
+
+    def readout(self, phi: torch.Tensor) -> torch.Tensor:
+        """The linear layer: ``W · φ`` per output (and per lane)."""
+        if self.num_lanes is None:
+            return phi @ self.weight.transpose(0, 1)
+        if phi.shape[0] != self.num_lanes:
+            raise ValueError(f"expected {self.num_lanes} lanes in the leading dimension, got {phi.shape[0]}")
+        return torch.einsum("lou,l...u->l...o", self.weight, phi)

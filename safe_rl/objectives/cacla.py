@@ -1,0 +1,139 @@
+"""CACLA (van Hasselt & Wiering) as a TorchRL loss module: paper eq. 4–9."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModule
+from tensordict.utils import NestedKey
+from torchrl.objectives import LossModule
+
+from safe_rl.objectives.linear import add_outer, learn_mask, rbf_of, reduce
+
+
+class CACLALoss(LossModule):
+    """Critic TD(0) and the CACLA actor rule.
+
+    * ``δ = r + γ·V(s')·(1 − terminated) − V(s)`` (eq. 4);
+    * ``loss_value = ½·δ²`` with the target detached, so an SGD step of size ``α_V`` is
+      ``θ ← θ + α_V·δ·∇V(s)`` (eq. 6);
+    * ``loss_actor = ½·[δ > 0]·(a − A(s))²`` with ``a`` and ``δ`` detached, so an SGD step of
+      size ``α_π`` is eq. 9: the actor moves toward the taken action only when ``δ > 0``.
+
+    With ``reduction="sum"`` (default) and networks holding one weight set per lane, each lane
+    receives exactly its own update. :meth:`sgd_step` performs that update in closed form for
+    linear (RBF) networks.
+
+    Args:
+        actor_network: ``observation -> param_mean`` (keys configurable with ``set_keys``).
+        value_network: ``observation -> state_value``.
+        gamma: discount factor ``γ``.
+        reduction: ``"sum"``, ``"mean"`` or ``"none"``.
+
+    Example:
+        >>> import math, torch
+        >>> from tensordict import TensorDict
+        >>> from tensordict.nn import TensorDictModule
+        >>> from safe_rl.modules import RBFNetwork
+        >>> from safe_rl.objectives import CACLALoss
+        >>> net = lambda: RBFNetwork([-math.pi, -3], [math.pi, 3], [34, 31], [2 * math.pi, None])
+        >>> loss = CACLALoss(TensorDictModule(net(), ["observation"], ["param_mean"]),
+        ...                  TensorDictModule(net(), ["observation"], ["state_value"]), gamma=0.5)
+        >>> td = TensorDict({"observation": torch.zeros(2, 2, dtype=torch.float64),
+        ...     "action": torch.ones(2, 1, dtype=torch.float64),
+        ...     "next": {"observation": torch.ones(2, 2, dtype=torch.float64),
+        ...              "reward": -torch.ones(2, 1, dtype=torch.float64),
+        ...              "terminated": torch.zeros(2, 1, dtype=torch.bool)}}, batch_size=[2])
+        >>> sorted(loss(td).keys())
+        ['loss_actor', 'loss_value', 'td_error']
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Tensordict keys the loss reads and writes."""
+
+        observation: NestedKey = "observation"
+        action: NestedKey = "action"
+        param_mean: NestedKey = "param_mean"
+        state_value: NestedKey = "state_value"
+        reward: NestedKey = "reward"
+        terminated: NestedKey = "terminated"
+        learn: NestedKey = "learn"
+
+    default_keys = _AcceptedKeys
+
+    def __init__(self, actor_network: TensorDictModule, value_network: TensorDictModule, *,
+                 gamma: float, reduction: str = "sum") -> None:
+        if not 0 <= gamma <= 1:
+            raise ValueError(f"gamma must lie in [0, 1], got {gamma!r}")
+        super().__init__()
+        self._tensor_keys = self._AcceptedKeys()
+        self.actor_network = actor_network
+        self.value_network = value_network
+        self.gamma = float(gamma)
+        self.reduction = reduction
+        reduce(torch.zeros(1), reduction)  # validate
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        """No value estimator: TD(0) targets are computed here."""
+
+    def _value(self, td: TensorDictBase) -> torch.Tensor:
+        return self.value_network(td.select(*self.value_network.in_keys).clone(False)).get(self.tensor_keys.state_value)
+
+    def td_error(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """``δ`` per transition, ``(N, 1)``, with gradients flowing into ``V(s)`` only."""
+        k = self.tensor_keys
+        nxt = tensordict.get("next")
+        with torch.no_grad():
+            v_next = self._value(nxt)
+        not_terminal = (~nxt.get(k.terminated)).to(v_next.dtype)
+        target = nxt.get(k.reward) + self.gamma * not_terminal * v_next
+        return target - self._value(tensordict)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        k = self.tensor_keys
+        delta = self.td_error(tensordict)
+        mask = learn_mask(tensordict, k.learn, delta)
+        loss_value = 0.5 * mask * delta.pow(2)
+        mean = self.actor_network(tensordict.select(*self.actor_network.in_keys).clone(False)).get(k.param_mean)
+        action = tensordict.get(k.action).detach().to(mean.dtype)
+        positive = (delta.detach() > 0).to(mean.dtype) * mask
+        loss_actor = 0.5 * positive * (action - mean).pow(2)
+        return TensorDict({"loss_value": reduce(loss_value, self.reduction),
+                           "loss_actor": reduce(loss_actor, self.reduction),
+                           "td_error": delta.detach()}, batch_size=[])
+
+    @torch.no_grad()
+    def sgd_step(self, tensordict: TensorDictBase, lr_value: float, lr_actor: float) -> torch.Tensor:
+        """The SGD step of :meth:`forward` (``reduction="sum"``) in closed form; returns ``δ``.
+
+        Requires both networks to be :class:`~safe_rl.modules.RBFNetwork` (linear in weights).
+        """
+        critic, actor = rbf_of(self.value_network), rbf_of(self.actor_network)
+        if critic is None or actor is None or self.reduction != "sum":
+            raise TypeError("sgd_step needs RBFNetwork actor and critic and reduction='sum'; "
+                            "use forward() with an optimizer otherwise")
+        k = self.tensor_keys
+        nxt = tensordict.get("next")
+        obs = tensordict.get(k.observation)
+        phi = critic.features(obs)  # (N, U)
+        v = critic.readout(phi)
+        v_next = critic(nxt.get(k.observation))
+        not_terminal = (~nxt.get(k.terminated)).to(v.dtype)
+        delta = nxt.get(k.reward) + self.gamma * not_terminal * v_next - v  # (N, 1)
+        mask = learn_mask(tensordict, k.learn, delta)
+        phi_a = phi if actor.num_centers == critic.num_centers and _same_grid(actor, critic) else actor.features(obs)
+        mean = actor.readout(phi_a)
+        action = tensordict.get(k.action).to(mean.dtype)
+        positive = (delta > 0).to(mean.dtype) * mask
+        lanes = critic.num_lanes is not None
+        add_outer(critic.weight, lr_value * mask * delta, phi, lanes)
+        add_outer(actor.weight, lr_actor * positive * (action - mean), phi_a, actor.num_lanes is not None)
+        return delta
+
+
+def _same_grid(a, b) -> bool:
+    """Whether two RBF networks share centres and widths (then ``φ`` is computed once)."""
+    return all(torch.equal(getattr(a, n), getattr(b, n)) for n, _ in a.named_buffers())

@@ -1,0 +1,57 @@
+"""Shared pieces of the TD(0) losses: key handling and the closed-form step for linear nets.
+
+For a network that is linear in its weights (an :class:`~safe_rl.modules.RBFNetwork`), one SGD
+step on ``½·δ²`` (target detached) is ``W ← W + α·δ·φ(s)``: computing it directly skips
+autograd and the optimizer, and the tests check that it equals the plain path exactly.
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModule
+
+from safe_rl.modules.rbf import RBFNetwork
+
+
+def rbf_of(module) -> RBFNetwork | None:
+    """The ``RBFNetwork`` inside a ``TensorDictModule`` (or itself), else ``None``."""
+    inner = module.module if isinstance(module, TensorDictModule) else module
+    return inner if isinstance(inner, RBFNetwork) else None
+
+
+def reduce(loss: torch.Tensor, reduction: str) -> torch.Tensor:
+    """``sum`` (each lane gets exactly its own update), ``mean`` or ``none``."""
+    if reduction == "sum":
+        return loss.sum()
+    if reduction == "mean":
+        return loss.mean()
+    if reduction == "none":
+        return loss
+    raise ValueError(f"reduction must be 'sum', 'mean' or 'none', got {reduction!r}")
+
+
+def learn_mask(tensordict: TensorDictBase, key, like: torch.Tensor) -> torch.Tensor:
+    """Per-transition 0/1 weight from ``key`` (all ones if the entry is absent)."""
+    mask = tensordict.get(key, None)
+    if mask is None:
+        return torch.ones_like(like)
+    return mask.reshape(like.shape).to(like.dtype)
+
+
+def add_outer(weight: torch.Tensor, scale: torch.Tensor, phi: torch.Tensor, lanes: bool,
+              output_index: torch.Tensor | None = None) -> None:
+    """In place: ``weight[.., o, :] += scale · φ`` for output ``o`` (all outputs if one)."""
+    # scale: (N, 1) ; phi: (N, U)
+    if lanes:
+        if output_index is None:
+            weight.add_(scale.unsqueeze(-1) * phi.unsqueeze(1))  # (L, 1, U) broadcast over outputs
+        else:
+            onehot = torch.nn.functional.one_hot(output_index, weight.shape[1]).to(weight.dtype)  # (L, O)
+            weight.add_((onehot * scale).unsqueeze(-1) * phi.unsqueeze(1))
+    else:
+        if output_index is None:
+            weight.add_((scale * phi).sum(0).unsqueeze(0))
+        else:
+            onehot = torch.nn.functional.one_hot(output_index, weight.shape[0]).to(weight.dtype)
+            weight.add_((onehot * scale).transpose(0, 1) @ phi)

@@ -1,0 +1,101 @@
+"""SARSA (paper eq. 3) as a TorchRL loss module, with the next action actually taken."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModule
+from tensordict.utils import NestedKey
+from torchrl.objectives import LossModule
+
+from safe_rl.objectives.linear import add_outer, learn_mask, rbf_of, reduce
+
+
+class SARSALoss(LossModule):
+    """``δ = r + γ·Q(s', a')·(1 − terminated) − Q(s, a)`` and ``loss_qvalue = ½·δ²``.
+
+    ``a`` is ``tensordict["action"]`` and ``a'`` is ``tensordict["next", "action"]``: the action
+    the ε-greedy policy actually chose at ``s'`` (on-policy). An SGD step of size ``α`` on the
+    loss is eq. 3 for a linear ``Q``: ``w_a ← w_a + α·δ·φ(s)``; :meth:`sgd_step` does it in
+    closed form for an :class:`~safe_rl.modules.RBFNetwork` with one output per action.
+
+    Example:
+        >>> import math, torch
+        >>> from tensordict import TensorDict
+        >>> from tensordict.nn import TensorDictModule
+        >>> from safe_rl.modules import RBFNetwork
+        >>> from safe_rl.objectives import SARSALoss
+        >>> q = RBFNetwork([-math.pi, -3], [math.pi, 3], [34, 31], [2 * math.pi, None], num_outputs=2)
+        >>> loss = SARSALoss(TensorDictModule(q, ["observation"], ["action_value"]), gamma=0.5)
+        >>> td = TensorDict({"observation": torch.zeros(1, 2, dtype=torch.float64), "action": torch.tensor([1]),
+        ...     "next": {"observation": torch.zeros(1, 2, dtype=torch.float64), "action": torch.tensor([0]),
+        ...              "reward": -torch.ones(1, 1, dtype=torch.float64),
+        ...              "terminated": torch.zeros(1, 1, dtype=torch.bool)}}, batch_size=[1])
+        >>> float(loss(td)["loss_qvalue"])
+        0.5
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Tensordict keys the loss reads."""
+
+        observation: NestedKey = "observation"
+        action: NestedKey = "action"
+        action_value: NestedKey = "action_value"
+        reward: NestedKey = "reward"
+        terminated: NestedKey = "terminated"
+        learn: NestedKey = "learn"
+
+    default_keys = _AcceptedKeys
+
+    def __init__(self, qvalue_network: TensorDictModule, *, gamma: float, reduction: str = "sum") -> None:
+        if not 0 <= gamma <= 1:
+            raise ValueError(f"gamma must lie in [0, 1], got {gamma!r}")
+        super().__init__()
+        self._tensor_keys = self._AcceptedKeys()
+        self.qvalue_network = qvalue_network
+        self.gamma = float(gamma)
+        self.reduction = reduction
+        reduce(torch.zeros(1), reduction)
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        """No value estimator: TD(0) targets are computed here."""
+
+    def _q(self, td: TensorDictBase, action: torch.Tensor) -> torch.Tensor:
+        q = self.qvalue_network(td.select(*self.qvalue_network.in_keys).clone(False)).get(self.tensor_keys.action_value)
+        return q.gather(-1, action.long().reshape(*q.shape[:-1], 1))
+
+    def td_error(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """``δ`` per transition, ``(N, 1)``."""
+        k = self.tensor_keys
+        nxt = tensordict.get("next")
+        with torch.no_grad():
+            q_next = self._q(nxt, nxt.get(k.action))
+        not_terminal = (~nxt.get(k.terminated)).to(q_next.dtype)
+        return nxt.get(k.reward) + self.gamma * not_terminal * q_next - self._q(tensordict, tensordict.get(k.action))
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        delta = self.td_error(tensordict)
+        mask = learn_mask(tensordict, self.tensor_keys.learn, delta)
+        return TensorDict({"loss_qvalue": reduce(0.5 * mask * delta.pow(2), self.reduction),
+                           "td_error": delta.detach()}, batch_size=[])
+
+    @torch.no_grad()
+    def sgd_step(self, tensordict: TensorDictBase, lr: float) -> torch.Tensor:
+        """The SGD step of :meth:`forward` (``reduction="sum"``) in closed form; returns ``δ``."""
+        net = rbf_of(self.qvalue_network)
+        if net is None or self.reduction != "sum":
+            raise TypeError("sgd_step needs an RBFNetwork Q and reduction='sum'; use forward() otherwise")
+        k = self.tensor_keys
+        nxt = tensordict.get("next")
+        phi = net.features(tensordict.get(k.observation))
+        a = tensordict.get(k.action).long().reshape(-1)
+        q_sa = net.readout(phi).gather(-1, a.unsqueeze(-1))
+        q_next = net(nxt.get(k.observation)).gather(-1, nxt.get(k.action).long().reshape(-1, 1))
+        not_terminal = (~nxt.get(k.terminated)).to(q_sa.dtype)
+        delta = nxt.get(k.reward) + self.gamma * not_terminal * q_next - q_sa
+        mask = learn_mask(tensordict, k.learn, delta)
+        add_outer(net.weight, lr * mask * delta, phi, net.num_lanes is not None, output_index=a)
+        return delta
