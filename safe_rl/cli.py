@@ -31,6 +31,51 @@ def _evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _train(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from safe_rl.reproduction.runner import experiment_paths
+    from safe_rl.training import load_experiment, train
+
+    cfg = load_experiment(args.config)
+    if args.quick:
+        cfg = cfg.quick()
+    if args.no_compile:
+        cfg.integrator.compile = False
+    out = Path(args.out)
+    records_path, ckpt = experiment_paths(out, cfg.name)
+    records_path.parent.mkdir(parents=True, exist_ok=True)
+    if args.resume and not ckpt.is_file():
+        raise ValueError(f"--resume: no checkpoint at {ckpt}")
+    result = train(cfg, checkpoint=ckpt, resume=args.resume, progress=not args.no_progress)
+    result.records.save_npz(records_path)
+    s = result.records.summary()
+    summary = {"experiment": cfg.name, **s, "paper": cfg.paper_end_time, "seconds": round(result.seconds, 2),
+               "env_steps": result.env_steps, "records": str(records_path)}
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        paper = "" if cfg.paper_end_time is None else f" (paper {cfg.paper_end_time:.2f} s)"
+        print(f"{cfg.name}: last-trial end-time {s['mean']:.2f} ± {s['std']:.2f} s over {s['runs']} runs{paper}; "
+              f"violations {s['violations']}, corrections {s['corrections']}, "
+              f"{result.env_steps} steps in {result.seconds:.1f} s -> {records_path}")
+    return 0
+
+
+def _reproduce(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from safe_rl.reproduction import reproduce
+
+    summary = reproduce(args.config, args.out, quick=args.quick, resume=args.resume, workers=args.workers,
+                        progress=not args.no_progress)
+    out = Path(args.out)
+    print((out / "table1.md").read_text(), end="")
+    print(f"training {summary['train_seconds']:.1f} s, total {summary['total_seconds']:.1f} s; "
+          f"wrote {out}/table1.csv, table1.md, fig2.png, fig3.png, fig4.png")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser (exposed for the docs and the tests)."""
     from safe_rl.systems import SYSTEMS
@@ -47,17 +92,41 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--json", action="store_true", help="print one JSON object")
     ev.add_argument("--plot", metavar="PNG", help="write θ(t), θ̇(t), u(t), L(t) to this file")
     ev.set_defaults(func=_evaluate)
+
+    tr = sub.add_parser("train", help="train one experiment from a YAML config")
+    tr.add_argument("config", help="experiment file, e.g. configs/cacla.yaml")
+    tr.add_argument("--out", default="runs", help="output folder (records and checkpoint under OUT/NAME/)")
+    tr.add_argument("--quick", action="store_true", help="a few runs x a few trials (smoke test)")
+    tr.add_argument("--resume", action="store_true", help="continue from OUT/NAME/checkpoint.pt")
+    tr.add_argument("--no-compile", action="store_true", help="run the integrator eagerly")
+    tr.add_argument("--no-progress", action="store_true", help="no progress bar")
+    tr.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    tr.set_defaults(func=_train)
+
+    rp = sub.add_parser("reproduce", help="the paper's Table 1 and Figures 2-4")
+    rp.add_argument("--config", default="configs/table1.yaml", help="suite file naming the experiments")
+    rp.add_argument("--out", default="out/reproduction", help="output folder")
+    rp.add_argument("--quick", action="store_true", help="a few runs x a few trials of each (smoke test)")
+    rp.add_argument("--resume", action="store_true", help="continue each experiment from its checkpoint")
+    rp.add_argument("--workers", type=int, default=None, help="parallel experiment processes (default: cores)")
+    rp.add_argument("--no-progress", action="store_true", help="no progress bars")
+    rp.set_defaults(func=_reproduce)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the console script; returns the exit status."""
+    from safe_rl.training.checkpoint import CheckpointError
+
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except ValueError as err:
+    except (ValueError, CheckpointError) as err:  # ConfigError is a ValueError
         print(f"safe-rl: error: {err}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print("safe-rl: interrupted; rerun with --resume to continue from the last checkpoint", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

@@ -59,7 +59,8 @@ class CLFEnv(EnvBase):
         self.dt = float(system.decision_interval)
         self.max_steps = max_steps
         self.dtype = dtype
-        self.integrator = Integrator(system.closed_loop, system.goal_event, self.dt, integrator)
+        self.integrator = Integrator(system.closed_loop_prepared, system.goal_event, self.dt, integrator,
+                                     prepare=system.prepare_param)
         self._make_specs()
 
     # ---- specs ------------------------------------------------------------------------------
@@ -100,7 +101,10 @@ class CLFEnv(EnvBase):
         """Integrate one decision interval for every lane with its ``w`` held."""
         x = tensordict.get("observation")
         t = tensordict.get("time")
-        w = self.clamp_param(tensordict.get("action"))
+        action = tensordict.get("action")
+        if action.shape != x.shape[:-1] + (1,):
+            raise ValueError(f"action must have shape {tuple(x.shape[:-1]) + (1,)}, got {tuple(action.shape)}")
+        w = self.clamp_param(action)
         result = self.integrator(x, w)
         hit = result.hit.unsqueeze(-1)
         t_next = t + torch.where(hit, result.hit_time.unsqueeze(-1), torch.full_like(t, self.dt))

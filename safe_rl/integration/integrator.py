@@ -58,12 +58,13 @@ class Integrator:
     """
 
     def __init__(self, rhs: Callable, event: Callable | None, duration: float,
-                 config: IntegratorConfig | None = None) -> None:
+                 config: IntegratorConfig | None = None, prepare: Callable | None = None) -> None:
         self.config = config or IntegratorConfig()
         self.config.validate()
         if not duration > 0:
             raise ValueError(f"duration must be > 0, got {duration!r}")
         self.rhs, self.event, self.duration = rhs, event, float(duration)
+        self.prepare = prepare  # per-interval precomputation of the held parameter
         c = self.config
         if c.method == "rk4":
             step = functools.partial(rk4_chunk, rhs, event, self.duration / c.substeps, c.chunk)
@@ -72,8 +73,13 @@ class Integrator:
         self._step = torch.compile(step, dynamic=False) if c.compile else step
 
     def __call__(self, x: torch.Tensor, w: torch.Tensor, h0: torch.Tensor | None = None) -> IntervalResult:
-        """Integrate one interval from ``x`` (``(N, n)``) with ``w`` (``(N, p)``) held."""
+        """Integrate one interval from ``x`` (``(N, n)``) with ``w`` (``(N, p)``) held.
+
+        With ``prepare``, ``rhs`` receives ``prepare(w)`` instead of ``w``.
+        """
         c = self.config
+        if self.prepare is not None:
+            w = self.prepare(w)
         if c.method == "rk4":
             return integrate_rk4(self.rhs, x, w, self.duration, event=self.event, substeps=c.substeps,
                                  chunk=c.chunk, chunk_fn=self._step)

@@ -38,6 +38,10 @@ class ControlAffineSystem(ABC):
     decision_interval: float = 0.25
     #: trials longer than this many decisions are truncated
     max_steps: int = 1000
+    #: the unit configs express controller parameters in (the pendulum: u_max)
+    param_unit: float = 1.0
+    #: per state coordinate, the ``(low, high)`` box a function approximator should cover
+    feature_box: tuple[tuple[float, float], ...] = ()
 
     @property
     def state_dim(self) -> int:
@@ -145,3 +149,11 @@ class ControlAffineSystem(ABC):
     def closed_loop(self, x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
         """Closed-loop vector field ``f(x) + g(x)·κ(x, w)`` with ``w`` held."""
         return self.dynamics(x, self.controller(x, w))
+
+    def prepare_param(self, w: torch.Tensor) -> torch.Tensor:
+        """Per-interval precomputation from ``w`` (held over the interval); identity by default."""
+        return w
+
+    def closed_loop_prepared(self, x: torch.Tensor, prepared: torch.Tensor) -> torch.Tensor:
+        """``closed_loop`` taking ``prepare_param(w)``; what the integrator evaluates per stage."""
+        return self.closed_loop(x, prepared)

@@ -102,6 +102,8 @@ class Pendulum(ControlAffineSystem):
         self._b = 1.0 / (params.mass * params.length**2)  # torque to angular acceleration
         self._gravity_torque = params.mass * params.gravity * params.length
         self.energy_top = 2.0 * self._a  # M at the upright rest state
+        self.param_unit = params.u_max
+        self.feature_box = ((-math.pi, math.pi), (-3.0, 3.0))  # paper Section 3.3
 
     # ---- dynamics -------------------------------------------------------------------------
     def f(self, x: torch.Tensor) -> torch.Tensor:
@@ -154,15 +156,21 @@ class Pendulum(ControlAffineSystem):
         """NaN actions become ``u_max``, Perkins & Barto's standard MEA level."""
         return self.params.u_max
 
-    def mea(self, theta: torch.Tensor, theta_dot: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    def prepare_param(self, w: torch.Tensor) -> torch.Tensor:
+        """``(w, φ, ε)`` of eq. 14, computed once per interval: ``(..., 3)``."""
+        ratio = w / self._gravity_torque
+        phi = torch.asin(ratio)
+        return torch.cat((w, phi, 0.5 * (phi - torch.asin(0.5 * ratio))), -1)
+
+    def mea(self, theta: torch.Tensor, theta_dot: torch.Tensor, w: torch.Tensor,
+            prepared: torch.Tensor | None = None) -> torch.Tensor:
         """MEA(θ, θ̇, w) of eq. 13–14 before clipping; θ must be wrapped to ``[-π, π)``.
 
         ``w`` is a torque; the switching sets sit where ``w`` balances gravity,
         ``φ = arcsin(w / (m g l))`` (the paper's ``arcsin w``).
         """
-        ratio = w / self._gravity_torque
-        phi = torch.asin(ratio)
-        eps = 0.5 * (phi - torch.asin(0.5 * ratio))
+        p = self.prepare_param(w) if prepared is None else prepared
+        phi, eps = p[..., 1:2], p[..., 2:3]
         pi = math.pi
         # E1 (closed intervals) matters while 0 < θ̇ < ε̇, E2 (half-open) while -ε̇ < θ̇ < 0
         in_e1 = ((theta - (phi - pi)).abs() <= eps) | ((theta + phi).abs() <= eps)
@@ -175,6 +183,10 @@ class Pendulum(ControlAffineSystem):
         return direction * w * torch.where(half, 0.5, 1.0)
 
     def controller(self, x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+        """``Γ(MEA(θ, θ̇, w))`` clipped to ``±u_max``, or the dissipation law inside G2."""
+        return self.controller_prepared(x, self.prepare_param(w))
+
+    def controller_prepared(self, x: torch.Tensor, prepared: torch.Tensor) -> torch.Tensor:
         """``Γ(MEA(θ, θ̇, w))`` clipped to ``±u_max``, or the dissipation law inside G2.
 
         Inside G2 (``M ≥ M_top``) the paper applies ``u = −k·sgn(θ̇)(M − M_top)``, clipped.
@@ -189,7 +201,7 @@ class Pendulum(ControlAffineSystem):
         theta_dot = x[..., THETA_DOT:THETA_DOT + 1]
         u_max = self.params.u_max
         excess = self._a * (1.0 + torch.cos(theta)) + 0.5 * theta_dot**2 - self.energy_top
-        pump = self.mea(theta, theta_dot, w).clamp(-u_max, u_max)
+        pump = self.mea(theta, theta_dot, prepared[..., 0:1], prepared).clamp(-u_max, u_max)
         k = self.params.dissipation_gain
         if self.params.taper:
             level = torch.minimum(-k * excess, pump.abs()).clamp_min(-u_max)
@@ -200,7 +212,11 @@ class Pendulum(ControlAffineSystem):
 
     def closed_loop(self, x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
         """Fast path of ``f + g·κ(x, w)`` for this system."""
-        u = self.controller(x, w)
+        return self.closed_loop_prepared(x, self.prepare_param(w))
+
+    def closed_loop_prepared(self, x: torch.Tensor, prepared: torch.Tensor) -> torch.Tensor:
+        """``closed_loop`` with ``(w, φ, ε)`` precomputed (what the integrator evaluates)."""
+        u = self.controller_prepared(x, prepared)
         theta_ddot = self._a * torch.sin(x[..., THETA:THETA + 1]) + self._b * u
         return torch.cat((x[..., THETA_DOT:THETA_DOT + 1], theta_ddot), -1)
 

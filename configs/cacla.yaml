@@ -1,0 +1,26 @@
+# Table 1, CACLA: any w > 0 (paper Sections 1.1.1 and 3.3, Figure 3).
+name: cacla
+algorithm: cacla
+system: pendulum
+runs: 20
+trials: 1000
+gamma: 0.5
+seed: 5
+paper_end_time: 20.50
+checkpoint_every: 50
+cacla:
+  alpha_critic: 0.3
+  alpha_actor: 0.1
+  sigma_start: 0.225
+  sigma_end: 0.0
+  actor_init: 0.5       # initial actor output in units of u_max (the paper does not say)
+  actor_target: applied # move toward the w that was applied (after the safety mapping)
+rbf:
+  centers: [34, 31]
+  width_scale: 1.0
+  normalize: false
+integrator:
+  method: rk4
+  substeps: 40
+  chunk: 10
+  compile: true

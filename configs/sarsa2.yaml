@@ -1,0 +1,24 @@
+# Table 1, SARSA2: SARSA choosing w from {0.1, 0.5}·u_max (paper Section 3.3, Figure 2).
+name: sarsa2
+algorithm: sarsa
+system: pendulum
+runs: 20
+trials: 1000
+gamma: 0.5
+seed: 2
+paper_end_time: 66.78
+checkpoint_every: 50
+sarsa:
+  alpha: 0.3
+  epsilon_start: 0.1
+  epsilon_end: 0.0
+  values: [0.1, 0.5]        # in units of u_max
+rbf:
+  centers: [34, 31]     # 1054 units over theta in [-pi, pi) (periodic) x theta_dot in [-3, 3]
+  width_scale: 1.0
+  normalize: false
+integrator:
+  method: rk4           # fixed cost; 40 substeps keep the dissipation law stable (see README)
+  substeps: 40
+  chunk: 10
+  compile: true

@@ -1,0 +1,108 @@
+"""Table 1 (CSV and Markdown) and Figures 2–4 from the records of a suite."""
+
+from __future__ import annotations
+
+import csv
+import math
+from pathlib import Path
+
+import numpy as np
+
+from safe_rl.training.config import ExperimentConfig
+from safe_rl.training.records import TrialRecords
+
+
+def table_rows(configs: list[ExperimentConfig], records: dict[str, TrialRecords]) -> list[dict]:
+    """One row per experiment: last-trial end-time statistics, violations, the paper's value."""
+    rows = []
+    for c in configs:
+        s = records[c.name].summary()
+        rows.append({"experiment": c.name, "runs": s["runs"], "mean": s["mean"], "std": s["std"], "min": s["min"],
+                     "max": s["max"], "paper": c.paper_end_time, "violations": s["violations"],
+                     "corrections": s["corrections"], "truncated_last": s["truncated_last"],
+                     "truncated_all": s["truncated_all"], "lane_steps": s["steps"]})
+    return rows
+
+
+def write_table(rows: list[dict], baselines: list[tuple[str, float]], out_dir: Path) -> None:
+    """``table1.csv`` and ``table1.md`` (ours beside the paper's, plus constant controllers)."""
+    with open(out_dir / "table1.csv", "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["experiment", "runs", "end_time_mean", "end_time_std", "end_time_min", "end_time_max",
+                    "paper_end_time", "violations"])
+        for r in rows:
+            w.writerow([r["experiment"], r["runs"], f"{r['mean']:.4f}", f"{r['std']:.4f}", f"{r['min']:.4f}",
+                        f"{r['max']:.4f}", "" if r["paper"] is None else f"{r['paper']:.2f}", r["violations"]])
+    lines = ["| experiment | runs | trial-1000 end-time, mean ± std (s) | min | max | paper (s) | ours / paper |"
+             " violations | corrections | truncated (all trials) |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for r in rows:
+        ratio = "" if r["paper"] is None or math.isnan(r["mean"]) else f"{r['mean'] / r['paper']:.3f}"
+        paper = "" if r["paper"] is None else f"{r['paper']:.2f}"
+        lines.append(f"| {r['experiment']} | {r['runs']} | {r['mean']:.2f} ± {r['std']:.2f} | {r['min']:.2f} | "
+                     f"{r['max']:.2f} | {paper} | {ratio} | {r['violations']} | {r['corrections']} | "
+                     f"{r['truncated_all']} |")
+    for label, end in baselines:
+        lines.append(f"| {label} | – | {end:.2f} | – | – | – | – | 0 | 0 | 0 |")
+    (out_dir / "table1.md").write_text("\n".join(lines) + "\n")
+
+
+def _envelope(ax, rec: TrialRecords, title: str) -> None:
+    e = rec.end_time.numpy()
+    trials = np.arange(1, e.shape[1] + 1)
+    with np.errstate(all="ignore"):
+        ax.plot(trials, np.nanmax(e, 0), lw=0.6, color="tab:red", label="max")
+        ax.plot(trials, np.nanmean(e, 0), lw=0.9, color="black", label="mean")
+        ax.plot(trials, np.nanmin(e, 0), lw=0.6, color="tab:blue", label="min")
+    ax.set_title(title, fontsize=9)
+    ax.set_xlabel("trial")
+    ax.set_ylabel("end-time (s)")
+    ax.grid(alpha=0.3)
+
+
+def write_figures(configs: list[ExperimentConfig], records: dict[str, TrialRecords], out_dir: Path,
+                  u_max: float) -> None:
+    """fig2 (SARSA 1–4), fig3 (CACLA), fig4 (w in a last-trial run, CACLA vs SARSA 3)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    sarsa = [c for c in configs if c.algorithm == "sarsa"]
+    cacla = [c for c in configs if c.algorithm == "cacla"]
+    if sarsa:
+        cols = 2 if len(sarsa) > 1 else 1
+        rows = math.ceil(len(sarsa) / cols)
+        fig, axes = plt.subplots(rows, cols, figsize=(10, 3.2 * rows), squeeze=False)
+        for ax, c in zip(axes.flat, sarsa):
+            vals = ", ".join(f"{v:g}" for v in c.sarsa.values)
+            _envelope(ax, records[c.name], f"{c.name}: w ∈ {{{vals}}}·u_max")
+        for ax in list(axes.flat)[len(sarsa):]:
+            ax.axis("off")
+        axes.flat[0].legend(fontsize=8)
+        fig.tight_layout()
+        fig.savefig(out_dir / "fig2.png", dpi=110)
+        plt.close(fig)
+    if cacla:
+        fig, ax = plt.subplots(figsize=(6, 3.6))
+        _envelope(ax, records[cacla[0].name], f"{cacla[0].name}: any w > 0")
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        fig.savefig(out_dir / "fig3.png", dpi=110)
+        plt.close(fig)
+    ref = next((c for c in sarsa if c.name == "sarsa3"), sarsa[0] if sarsa else None)
+    if cacla and ref is not None:
+        fig, ax = plt.subplots(figsize=(7, 3.6))
+        for c, style in ((cacla[0], "-"), (ref, ":")):
+            w = records[c.name].last_trial_w[0].numpy()
+            w = w[~np.isnan(w)]
+            t = 0.25 * np.arange(len(w))
+            ax.step(t, w, where="post", ls=style, label=f"{c.name} (run 1, last trial)")
+        ax.axhline(u_max, color="grey", lw=0.8, ls="--", label="u_max")
+        ax.set_xlabel("time (s)")
+        ax.set_ylabel("w")
+        ax.legend(fontsize=8)
+        ax.grid(alpha=0.3)
+        fig.tight_layout()
+        fig.savefig(out_dir / "fig4.png", dpi=110)
+        plt.close(fig)

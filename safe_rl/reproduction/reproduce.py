@@ -1,0 +1,50 @@
+"""``safe-rl reproduce``: every experiment of a suite, then the table and the figures."""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from pathlib import Path
+
+from safe_rl.reproduction.report import table_rows, write_figures, write_table
+from safe_rl.reproduction.runner import load_records, quick_configs, run_suite
+from safe_rl.training.config import load_suite
+
+log = logging.getLogger(__name__)
+
+
+def reproduce(suite_path: str | Path, out_dir: str | Path, *, quick: bool = False, resume: bool = False,
+              workers: int | None = None, progress: bool = True, device: str = "cpu") -> dict:
+    """Run the suite and write ``table1.csv``, ``table1.md``, ``fig2-4.png`` and ``timings.json``.
+
+    Example (a few seconds with ``quick``):
+        >>> from safe_rl.reproduction import reproduce
+        >>> summary = reproduce("configs/table1.yaml", "/tmp/quick", quick=True, progress=False)  # doctest: +SKIP
+    """
+    from safe_rl.evaluation import rollout_constant
+    from safe_rl.systems.registry import make_system
+
+    suite, configs = load_suite(suite_path)
+    if quick:
+        configs = quick_configs(configs)
+        for c in configs:
+            c.integrator.compile = False
+    out_dir = Path(out_dir)
+    start = time.perf_counter()
+    timings = run_suite(configs, out_dir, resume=resume, workers=workers, progress=progress, device=device)
+    train_seconds = time.perf_counter() - start
+    records = load_records(out_dir, configs)
+    rows = table_rows(configs, records)
+    system = configs[0].system
+    unit = make_system(system, **configs[0].system_params).param_unit
+    baselines = []
+    for frac in suite.baselines:
+        s = rollout_constant(system, frac * unit)
+        baselines.append((f"constant w = {frac:g}·u_max", s.end_time))
+    write_table(rows, baselines, out_dir)
+    write_figures(configs, records, out_dir, unit)
+    summary = {"train_seconds": train_seconds, "total_seconds": time.perf_counter() - start,
+               "experiments": timings, "rows": rows, "baselines": baselines}
+    (out_dir / "timings.json").write_text(json.dumps(summary, indent=2, default=str))
+    return summary

@@ -1,0 +1,9 @@
+"""Configs and the shared training loop."""
+
+from safe_rl.training.config import (ConfigError, ExperimentConfig, SuiteConfig, load_experiment,
+                                     load_suite)
+from safe_rl.training.loop import TrainResult, train
+from safe_rl.training.records import TrialRecords
+
+__all__ = ["ConfigError", "ExperimentConfig", "SuiteConfig", "TrainResult", "TrialRecords", "load_experiment",
+           "load_suite", "train"]

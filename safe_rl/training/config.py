@@ -1,0 +1,229 @@
+"""Typed experiment configs, loaded strictly from YAML.
+
+Every field is documented next to it. Loading rejects unknown keys, wrong types and impossible
+values with one message naming the key and the file (``ConfigError``); the CLI prints it and
+exits with status 2.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+
+from safe_rl.integration.integrator import IntegratorConfig
+
+
+class ConfigError(ValueError):
+    """A config file is malformed; the message names the file and the key."""
+
+
+@dataclass
+class SarsaConfig:
+    """SARSA (paper Section 3.3)."""
+
+    alpha: float = 0.3  # learning rate α of eq. 3
+    epsilon_start: float = 0.1  # ε-greedy exploration at trial 1 ...
+    epsilon_end: float = 0.0  # ... linearly to this at the last trial
+    values: list[float] = field(default_factory=lambda: [0.5, 1.0])  # the two w, in units of system.param_unit
+
+    def validate(self) -> None:
+        _check(0 < self.alpha <= 1, "alpha", "must lie in (0, 1]")
+        _check(0 <= self.epsilon_end <= self.epsilon_start <= 1, "epsilon_start",
+               "and epsilon_end must satisfy 0 <= epsilon_end <= epsilon_start <= 1")
+        _check(len(self.values) >= 1 and all(v > 0 and math.isfinite(v) for v in self.values), "values",
+               "must be a non-empty list of finite numbers > 0")
+
+
+@dataclass
+class CaclaConfig:
+    """CACLA (paper Sections 1.1.1 and 3.3)."""
+
+    alpha_critic: float = 0.3  # α_V of eq. 6
+    alpha_actor: float = 0.1  # α_π of eq. 9
+    sigma_start: float = 0.225  # Gaussian exploration σ (eq. 8) at trial 0 ...
+    sigma_end: float = 0.0  # ... linearly to this at the last trial
+    actor_init: float = 0.5  # initial actor output, in units of system.param_unit (the paper is silent)
+    actor_target: Literal["applied", "sent"] = "applied"  # learn toward the w applied, or the raw sample
+
+    def validate(self) -> None:
+        _check(0 < self.alpha_critic <= 1, "alpha_critic", "must lie in (0, 1]")
+        _check(0 < self.alpha_actor <= 1, "alpha_actor", "must lie in (0, 1]")
+        _check(0 <= self.sigma_end <= self.sigma_start, "sigma_start", "and sigma_end must satisfy 0 <= end <= start")
+        _check(math.isfinite(self.actor_init), "actor_init", "must be finite")
+        _check(self.actor_target in ("applied", "sent"), "actor_target", "must be 'applied' or 'sent'")
+
+
+@dataclass
+class RBFConfig:
+    """The grid of Gaussian units (paper eq. 17–18, Section 3.3)."""
+
+    centers: list[int] = field(default_factory=lambda: [34, 31])  # units per state dimension (1054)
+    width_scale: float = 1.0  # σ_j = (width_scale · spacing_j)², see REPRODUCTION.md
+    normalize: bool = False  # divide activations by their sum
+
+    def validate(self) -> None:
+        _check(len(self.centers) >= 1 and all(isinstance(c, int) and c >= 1 for c in self.centers), "centers",
+               "must be a list of positive integers")
+        _check(self.width_scale > 0, "width_scale", "must be > 0")
+
+
+@dataclass
+class ExperimentConfig:
+    """One experiment of Table 1: an algorithm, its hyperparameters, ``runs`` independent lanes."""
+
+    name: str = "experiment"
+    algorithm: Literal["sarsa", "cacla"] = "cacla"
+    system: str = "pendulum"
+    system_params: dict[str, Any] = field(default_factory=dict)  # overrides of the system's constructor
+    runs: int = 20  # independent runs, trained as lanes of one batched env
+    trials: int = 1000  # trials per run; the last one is greedy
+    gamma: float = 0.5  # discount γ
+    seed: int = 0
+    paper_end_time: float | None = None  # the paper's Table 1 value, for the report
+    checkpoint_every: int = 50  # trials (of the slowest lane) between checkpoints
+    integrator: IntegratorConfig = field(default_factory=lambda: IntegratorConfig(method="rk4", compile=True))
+    rbf: RBFConfig = field(default_factory=RBFConfig)
+    sarsa: SarsaConfig = field(default_factory=SarsaConfig)
+    cacla: CaclaConfig = field(default_factory=CaclaConfig)
+
+    def validate(self) -> None:
+        _check(self.algorithm in ("sarsa", "cacla"), "algorithm", "must be 'sarsa' or 'cacla'")
+        _check(self.runs >= 1, "runs", "must be >= 1")
+        _check(self.trials >= 2, "trials", "must be >= 2")
+        _check(0 <= self.gamma <= 1, "gamma", "must lie in [0, 1]")
+        _check(self.checkpoint_every >= 1, "checkpoint_every", "must be >= 1")
+        from safe_rl.systems.registry import SYSTEMS
+
+        _check(self.system in SYSTEMS, "system", f"must be one of {sorted(SYSTEMS)}")
+        for name in ("integrator", "rbf", "sarsa", "cacla"):
+            try:
+                getattr(self, name).validate()
+            except ValueError as err:
+                raise ValueError(f"{name}.{err}") from None
+
+    def quick(self, runs: int = 2, trials: int = 5) -> ExperimentConfig:
+        """A few runs × a few trials of the same experiment (smoke tests)."""
+        return dataclasses.replace(self, runs=min(self.runs, runs), trials=trials,
+                                   checkpoint_every=min(self.checkpoint_every, 2))
+
+
+@dataclass
+class SuiteConfig:
+    """A file that names several experiment files (relative to itself)."""
+
+    name: str = "suite"
+    experiments: list[str] = field(default_factory=list)
+    baselines: list[float] = field(default_factory=lambda: [1.0, 0.5])  # constant-w rows, units of param_unit
+
+
+def _check(ok: bool, key: str, message: str) -> None:
+    if not ok:
+        raise ValueError(f"{key} {message}")
+
+
+# ---- strict YAML loading -----------------------------------------------------------------------
+def _coerce(value: Any, kind: Any, key: str) -> Any:
+    """Check ``value`` against the annotation ``kind``; build nested dataclasses."""
+    origin = typing.get_origin(kind)
+    if dataclasses.is_dataclass(kind):
+        if not isinstance(value, dict):
+            raise ConfigError(f"{key}: expected a mapping, got {type(value).__name__}")
+        return _build(kind, value, key + ".")
+    if origin in (typing.Union, types.UnionType):
+        args = typing.get_args(kind)
+        if value is None and type(None) in args:
+            return None
+        return _coerce(value, next(a for a in args if a is not type(None)), key)
+    if origin is Literal:
+        if value not in typing.get_args(kind):
+            raise ConfigError(f"{key}: expected one of {list(typing.get_args(kind))}, got {value!r}")
+        return value
+    if origin is list:
+        if not isinstance(value, list):
+            raise ConfigError(f"{key}: expected a list, got {type(value).__name__}")
+        (item,) = typing.get_args(kind)
+        return [_coerce(v, item, f"{key}[{i}]") for i, v in enumerate(value)]
+    if origin is dict:
+        if not isinstance(value, dict):
+            raise ConfigError(f"{key}: expected a mapping, got {type(value).__name__}")
+        return dict(value)
+    if kind is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{key}: expected true or false, got {value!r}")
+        return value
+    if kind is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{key}: expected an integer, got {value!r}")
+        return value
+    if kind is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{key}: expected a number, got {value!r}")
+        return float(value)
+    if kind is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{key}: expected a string, got {value!r}")
+        return value
+    return value
+
+
+def _build(cls, data: dict, prefix: str = ""):
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    for key in data:
+        if key not in names:
+            raise ConfigError(f"unknown key '{prefix}{key}' (known: {', '.join(sorted(names))})")
+    kwargs = {k: _coerce(v, hints[k], prefix + k) for k, v in data.items()}
+    return cls(**kwargs)
+
+
+def _read_yaml(path: Path) -> dict:
+    try:
+        text = path.read_text()
+    except OSError as err:
+        raise ConfigError(f"{path}: cannot read ({err.strerror})") from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as err:
+        raise ConfigError(f"{path}: not valid YAML ({str(err).splitlines()[0]})") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: expected a mapping at the top level")
+    return data
+
+
+def load_experiment(path: str | Path) -> ExperimentConfig:
+    """Load and validate one experiment file; errors name the key and the file."""
+    path = Path(path)
+    data = _read_yaml(path)
+    try:
+        cfg = _build(ExperimentConfig, data)
+        cfg.validate()
+    except ConfigError as err:
+        raise ConfigError(f"{path}: {err}") from None
+    except (ValueError, TypeError) as err:
+        raise ConfigError(f"{path}: {err}") from None
+    return cfg
+
+
+def load_suite(path: str | Path) -> tuple[SuiteConfig, list[ExperimentConfig]]:
+    """Load a suite file and every experiment it names."""
+    path = Path(path)
+    try:
+        suite = _build(SuiteConfig, _read_yaml(path))
+    except ConfigError as err:
+        raise ConfigError(f"{path}: {err}") from None if not str(err).startswith(str(path)) else None
+    if not suite.experiments:
+        raise ConfigError(f"{path}: experiments must name at least one experiment file")
+    return suite, [load_experiment(path.parent / name) for name in suite.experiments]
+
+
+def is_suite(path: str | Path) -> bool:
+    """Whether a YAML file is a suite (has an ``experiments`` list)."""
+    data = _read_yaml(Path(path))
+    return "experiments" in data

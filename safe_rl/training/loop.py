@@ -1,0 +1,224 @@
+"""One online training loop for any CLF-constrained env and either loss.
+
+Every lane is an independent run with its own trial counter and exploration schedule. Each
+step: act → ``env.step`` (the safety transform maps and audits the action) → one SGD step of
+the loss module → per-trial bookkeeping → partial reset of the lanes that finished a trial.
+Checkpoints are taken whenever the slowest lane passes a multiple of ``checkpoint_every``
+trials; ``resume=True`` continues from the last one and reaches exactly the result of an
+uninterrupted run with the same seed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import logging
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import torch
+from tensordict import TensorDict
+
+from safe_rl.envs.factory import make_env
+from safe_rl.training.agents import Agent, build_agent
+from safe_rl.training.checkpoint import load_checkpoint, save_checkpoint
+from safe_rl.training.config import ExperimentConfig
+from safe_rl.training.records import TrialRecords
+
+log = logging.getLogger(__name__)
+
+ACCUMULATORS = ("ret", "violations", "corrections", "w_sum", "steps")
+
+
+@dataclass
+class TrainResult:
+    """What :func:`train` returns."""
+
+    config: ExperimentConfig
+    records: TrialRecords
+    env_steps: int  # batched steps
+    lane_steps: int  # sum over lanes
+    seconds: float
+
+
+def fingerprint(cfg: ExperimentConfig) -> str:
+    """A hash of every config value: a checkpoint only resumes the experiment that wrote it."""
+    blob = json.dumps(dataclasses.asdict(cfg), sort_keys=True, default=str)
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def make_training_env(cfg: ExperimentConfig, device):
+    """The constrained env of an experiment (discrete parameters for SARSA)."""
+    values = None
+    system_unit = None
+    if cfg.algorithm == "sarsa":
+        from safe_rl.systems.registry import make_system
+
+        system_unit = make_system(cfg.system, **cfg.system_params).param_unit
+        values = [v * system_unit for v in cfg.sarsa.values]
+    return make_env(cfg.system, num_envs=cfg.runs, integrator=dataclasses.replace(cfg.integrator),
+                    device=device, discrete_values=values, **cfg.system_params)
+
+
+class _Run:
+    """The mutable state of one training run (everything a checkpoint holds)."""
+
+    def __init__(self, cfg: ExperimentConfig, device) -> None:
+        self.cfg = cfg
+        self.device = torch.device(device)
+        self.env = make_training_env(cfg, self.device)
+        self.system = self.env.base_env.system
+        self.generator = torch.Generator(device=self.device).manual_seed(cfg.seed)
+        self.agent: Agent = build_agent(cfg, self.system, self.generator, self.device)
+        n = cfg.runs
+        self.trial = torch.zeros(n, dtype=torch.int64, device=self.device)
+        self.acc = {k: torch.zeros(n, dtype=torch.float64, device=self.device) for k in ACCUMULATORS}
+        self.records = TrialRecords.empty(n, cfg.trials, self.env.base_env.max_steps, self.device)
+        self.env_steps = 0
+        self.next_checkpoint = cfg.checkpoint_every
+        self.root = self.agent.act(self.env.reset(), self.trial)
+
+    # ---- one step ---------------------------------------------------------------------------
+    def step(self) -> None:
+        cfg, agent = self.cfg, self.agent
+        td = self.env.step(self.root)
+        nxt = td.get("next")
+        learning = self.trial < cfg.trials
+        td.set("learn", learning.unsqueeze(-1))
+        if agent.chooses_next_action_first:
+            agent.act(nxt, self.trial)  # a' at s', before the update (SARSA's on-policy target)
+        agent.update(td)
+        self._account(nxt, learning)
+        self.env_steps += 1
+        done = nxt.get("done").squeeze(-1)
+        root = nxt.exclude("reward", "done", "terminated", "truncated")
+        if bool(done.any()):
+            kept_action = root.get("action", None)
+            root = self.env.reset(root.set("_reset", done.unsqueeze(-1)))
+            fresh = agent.act(root, self.trial).get("action")
+            if agent.chooses_next_action_first and kept_action is not None:
+                mask = done.reshape(done.shape + (1,) * (fresh.ndim - 1))
+                root.set("action", torch.where(mask, fresh, kept_action))
+        elif not agent.chooses_next_action_first:
+            agent.act(root, self.trial)
+        self.root = root
+
+    def _account(self, nxt: TensorDict, learning: torch.Tensor) -> None:
+        acc, rec, n = self.acc, self.records, self.cfg.runs
+        applied = nxt.get("applied_param").squeeze(-1)
+        last = learning & (self.trial == self.cfg.trials - 1)
+        if bool(last.any()):
+            col = acc["steps"].long().clamp_max(rec.last_trial_w.shape[1] - 1)
+            lanes = torch.arange(n, device=self.device)
+            rec.last_trial_w[lanes[last], col[last]] = applied[last]
+        acc["ret"] += nxt.get("reward").squeeze(-1)
+        acc["violations"] += nxt.get("lyapunov_violation").squeeze(-1).to(torch.float64)
+        acc["corrections"] += nxt.get("action_corrected").squeeze(-1).to(torch.float64)
+        acc["w_sum"] += applied
+        acc["steps"] += 1
+        done = nxt.get("done").squeeze(-1)
+        ended = done & learning
+        if bool(ended.any()):
+            lanes = torch.arange(n, device=self.device)[ended]
+            col = self.trial[ended]
+            term = nxt.get("terminated").squeeze(-1)[ended]
+            t_end = nxt.get("time").squeeze(-1)[ended]
+            rec.end_time[lanes, col] = torch.where(term, t_end, torch.full_like(t_end, float("nan")))
+            rec.ret[lanes, col] = acc["ret"][ended]
+            rec.mean_w[lanes, col] = acc["w_sum"][ended] / acc["steps"][ended]
+            rec.steps[lanes, col] = acc["steps"][ended].long()
+            rec.violations[lanes, col] = acc["violations"][ended].long()
+            rec.corrections[lanes, col] = acc["corrections"][ended].long()
+            rec.truncated[lanes, col] = ~term
+        if bool(done.any()):
+            for v in acc.values():
+                v[done] = 0.0
+            self.trial = torch.where(ended, self.trial + 1, self.trial)
+
+    # ---- checkpoints --------------------------------------------------------------------------
+    def state(self) -> dict:
+        return {
+            "fingerprint": fingerprint(self.cfg),
+            "root": self.root.to_dict(),
+            "networks": {k: v.state_dict() for k, v in self.agent.networks.items()},
+            "generator": self.generator.get_state(),
+            "trial": self.trial, "acc": self.acc, "records": self.records.as_dict(),
+            "env_steps": self.env_steps, "next_checkpoint": self.next_checkpoint,
+        }
+
+    def load(self, data: dict) -> None:
+        self.root = TensorDict(data["root"], batch_size=self.env.batch_size, device=self.device)
+        for k, net in self.agent.networks.items():
+            net.load_state_dict(data["networks"][k])
+        self.generator.set_state(data["generator"])
+        self.trial = data["trial"].to(self.device)
+        self.acc = {k: v.to(self.device) for k, v in data["acc"].items()}
+        self.records = TrialRecords.from_dict({k: v.to(self.device) for k, v in data["records"].items()})
+        self.env_steps = int(data["env_steps"])
+        self.next_checkpoint = int(data["next_checkpoint"])
+
+
+def train(cfg: ExperimentConfig, *, device: str | torch.device = "cpu", checkpoint: str | Path | None = None,
+          resume: bool = False, progress: bool | Callable[[int, int], None] = True,
+          max_env_steps: int | None = None) -> TrainResult:
+    """Train ``cfg.runs`` independent runs of ``cfg`` for ``cfg.trials`` trials each.
+
+    Args:
+        cfg: the experiment.
+        device: where the env, networks and records live.
+        checkpoint: file for periodic checkpoints (none if ``None``).
+        resume: continue from ``checkpoint`` (it must exist and match ``cfg``).
+        progress: show a tqdm bar (trials/s, ETA) on stderr, or a callback ``(done, total)``.
+        max_env_steps: stop early after this many batched steps (for tests of resuming).
+
+    Example:
+        >>> from safe_rl.training import ExperimentConfig, train
+        >>> cfg = ExperimentConfig(algorithm="sarsa", runs=2, trials=2)
+        >>> cfg.integrator.compile = False
+        >>> result = train(cfg, progress=False)
+        >>> result.records.end_time.shape
+        torch.Size([2, 2])
+    """
+    cfg.validate()
+    start = time.perf_counter()
+    run = _Run(cfg, device)
+    if resume:
+        if checkpoint is None:
+            raise ValueError("resume needs a checkpoint path")
+        run.load(load_checkpoint(checkpoint, fingerprint(cfg)))
+        log.info("resumed %s at %d steps", cfg.name, run.env_steps)
+    total = cfg.runs * cfg.trials
+    bar = _progress(total, cfg.name) if progress is True else None
+    callback = progress if callable(progress) else None
+    done_before = int(run.trial.clamp_max(cfg.trials).sum())
+    if bar is not None:
+        bar.update(done_before)
+    while bool((run.trial < cfg.trials).any()):
+        if max_env_steps is not None and run.env_steps >= max_env_steps:
+            break
+        run.step()
+        done_now = int(run.trial.clamp_max(cfg.trials).sum())
+        if done_now != done_before:
+            if bar is not None:
+                bar.update(done_now - done_before)
+            if callback is not None:
+                callback(done_now, total)
+            done_before = done_now
+        if checkpoint is not None and int(run.trial.min()) >= run.next_checkpoint:
+            run.next_checkpoint += cfg.checkpoint_every
+            save_checkpoint(checkpoint, run.state())
+    if bar is not None:
+        bar.close()
+    if checkpoint is not None:
+        save_checkpoint(checkpoint, run.state())
+    return TrainResult(config=cfg, records=run.records, env_steps=run.env_steps,
+                       lane_steps=int(run.records.steps.sum()), seconds=time.perf_counter() - start)
+
+
+def _progress(total: int, name: str):
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=name, unit="trial", dynamic_ncols=True, smoothing=0.05)

@@ -1,0 +1,72 @@
+"""Per-trial records of a training run: one row per lane (run), one column per trial."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+from pathlib import Path
+
+import numpy as np
+import torch
+
+FLOAT_FIELDS = ("end_time", "ret", "mean_w")
+INT_FIELDS = ("steps", "violations", "corrections")
+BOOL_FIELDS = ("truncated",)
+
+
+@dataclass
+class TrialRecords:
+    """``(runs, trials)`` tensors; ``end_time`` is NaN where the trial was truncated.
+
+    ``last_trial_w`` holds the applied ``w`` of every decision of each run's last trial
+    (``(runs, max_steps)``, NaN-padded), for Figure 4.
+    """
+
+    end_time: torch.Tensor
+    ret: torch.Tensor
+    mean_w: torch.Tensor
+    steps: torch.Tensor
+    violations: torch.Tensor
+    corrections: torch.Tensor
+    truncated: torch.Tensor
+    last_trial_w: torch.Tensor
+
+    @classmethod
+    def empty(cls, runs: int, trials: int, max_steps: int, device) -> TrialRecords:
+        """All-NaN / zero records."""
+        f = lambda: torch.full((runs, trials), float("nan"), dtype=torch.float64, device=device)  # noqa: E731
+        i = lambda: torch.zeros(runs, trials, dtype=torch.int64, device=device)  # noqa: E731
+        return cls(end_time=f(), ret=f(), mean_w=f(), steps=i(), violations=i(), corrections=i(),
+                   truncated=torch.zeros(runs, trials, dtype=torch.bool, device=device),
+                   last_trial_w=torch.full((runs, max_steps), float("nan"), dtype=torch.float64, device=device))
+
+    def as_dict(self) -> dict[str, torch.Tensor]:
+        """Field name → tensor."""
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+    @classmethod
+    def from_dict(cls, data: dict[str, torch.Tensor]) -> TrialRecords:
+        """Inverse of :meth:`as_dict`."""
+        return cls(**{f.name: data[f.name] for f in fields(cls)})
+
+    def save_npz(self, path: str | Path) -> None:
+        """Write every field as a numpy array."""
+        np.savez(path, **{k: v.cpu().numpy() for k, v in self.as_dict().items()})
+
+    @classmethod
+    def load_npz(cls, path: str | Path) -> TrialRecords:
+        """Read a file written by :meth:`save_npz` (no pickles)."""
+        with np.load(path, allow_pickle=False) as data:
+            return cls(**{f.name: torch.from_numpy(data[f.name]) for f in fields(cls)})
+
+    def summary(self) -> dict[str, float]:
+        """Last-trial statistics over the runs, and totals over all trials."""
+        last = self.end_time[:, -1]
+        ok = last[~torch.isnan(last)]
+        stat = (lambda fn: float(fn(ok)) if ok.numel() else float("nan"))
+        return {
+            "runs": int(self.end_time.shape[0]),
+            "mean": stat(torch.mean), "std": stat(lambda t: t.std(unbiased=False)), "min": stat(torch.min),
+            "max": stat(torch.max), "truncated_last": int(torch.isnan(last).sum()),
+            "truncated_all": int(self.truncated.sum()), "violations": int(self.violations.sum()),
+            "corrections": int(self.corrections.sum()), "steps": int(self.steps.sum()),
+        }
