@@ -19,8 +19,9 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
-#: exponents beyond this are flushed to exactly zero (avoids slow denormal floats)
-_FLUSH = 600.0
+#: total exponent beyond which an activation is flushed to exactly zero: e^-700 ≈ 1e-304 is still a
+#: normal float64, so no product of per-dimension factors can become a (slow) denormal
+_FLUSH = 700.0
 
 
 class RBFNetwork(nn.Module):
@@ -95,12 +96,13 @@ class RBFNetwork(nn.Module):
     def features(self, x: torch.Tensor) -> torch.Tensor:
         """Activations ``φ(x)``, shape ``(..., num_units)`` (row-major over the grid)."""
         phi = None
+        flush = _FLUSH / len(self.periods)  # per dimension, so the product stays >= e^-700
         for j, period in enumerate(self.periods):
             d = x[..., j:j + 1] - getattr(self, f"centers_{j}")  # (..., n_j)
             if period is not None:
                 d = torch.remainder(d + 0.5 * period, period) - 0.5 * period
             arg = d * d * getattr(self, f"inv_width_{j}")
-            g = torch.where(arg > _FLUSH, torch.zeros_like(arg), torch.exp(-arg))
+            g = torch.where(arg > flush, torch.zeros_like(arg), torch.exp(-arg))
             phi = g if phi is None else (phi.unsqueeze(-1) * g.unsqueeze(-2)).flatten(-2)
         if self.normalize:
             phi = phi / phi.sum(-1, keepdim=True).clamp_min(1e-300)

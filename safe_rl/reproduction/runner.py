@@ -74,7 +74,9 @@ def run_suite(configs: list[ExperimentConfig], out_dir: str | Path, *, resume: b
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     workers = workers or min(len(configs), max(1, (os.cpu_count() or 1)))
-    jobs = [(cfg, out_dir, resume, device, progress, i % max(workers, 1)) for i, cfg in enumerate(configs)]
+    # longest expected first (the paper's end-time x runs x trials), so the workers finish together
+    order = sorted(configs, key=lambda c: -(c.paper_end_time or 0.0) * c.runs * c.trials)
+    jobs = [(cfg, out_dir, resume, device, progress, i % max(workers, 1)) for i, cfg in enumerate(order)]
     start = time.perf_counter()
     if workers == 1:
         timings = [_worker(j) for j in jobs]
@@ -82,6 +84,7 @@ def run_suite(configs: list[ExperimentConfig], out_dir: str | Path, *, resume: b
         ctx = mp.get_context("spawn")
         with ctx.Pool(workers) as pool:
             timings = pool.map(_worker, jobs, chunksize=1)
+    timings.sort(key=lambda t: [c.name for c in configs].index(t["name"]))
     log.info("suite finished in %.1f s", time.perf_counter() - start)
     return timings
 

@@ -75,12 +75,10 @@ def build_agent(cfg: ExperimentConfig, system: ControlAffineSystem, generator: t
     lanes = cfg.runs
     if cfg.algorithm == "cacla":
         actor = make_rbf(system, cfg, outputs=1, lanes=lanes, init=0.0, device=device)
-        with torch.no_grad():  # a flat initial actor at actor_init (the features sum is not constant)
+        with torch.no_grad():  # equal weights, scaled so the mean output over the box is actor_init
             target = cfg.cacla.actor_init * system.param_unit
-            grid = _grid_states(system, device)
-            phi = actor.features(grid)
-            sol = torch.linalg.lstsq(phi, torch.full((phi.shape[0], 1), target, dtype=phi.dtype)).solution
-            actor.weight.copy_(sol.T.expand_as(actor.weight[:, 0, :]).unsqueeze(1))
+            mean_activation = actor.features(_grid_states(system, device)).sum(-1).mean()
+            actor.weight.fill_(float(target / mean_activation))
         critic = make_rbf(system, cfg, outputs=1, lanes=lanes, init=0.0, device=device)
         actor_m = TensorDictModule(actor, ["observation"], ["param_mean"])
         critic_m = TensorDictModule(critic, ["observation"], ["state_value"])

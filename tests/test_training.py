@@ -1,0 +1,155 @@
+"""The training loop, configs, checkpoints and resuming."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from safe_rl.training import ConfigError, ExperimentConfig, load_experiment, load_suite, train
+from safe_rl.training.agents import schedule
+from safe_rl.training.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from safe_rl.training.loop import fingerprint
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def small(algorithm: str, **kw) -> ExperimentConfig:
+    cfg = ExperimentConfig(name=f"t-{algorithm}", algorithm=algorithm, runs=3, trials=4, seed=11,
+                           checkpoint_every=1, **kw)
+    cfg.integrator = dataclasses.replace(cfg.integrator, method="dopri5", compile=False)  # cheapest eager
+    return cfg
+
+
+def test_schedule_is_linear_and_greedy_at_the_last_trial():
+    s = schedule(0.225, 0.0, torch.arange(1000), 1000)
+    assert s[0].item() == pytest.approx(0.225) and s[-1].item() == 0.0
+    assert s[500].item() == pytest.approx(0.225 * (1 - 500 / 999))
+
+
+@pytest.mark.parametrize("algorithm", ["sarsa", "cacla"])
+def test_training_records_every_trial_without_violations(algorithm):
+    result = train(small(algorithm), progress=False)
+    r = result.records
+    assert not torch.isnan(r.end_time).any() and not r.truncated.any()
+    assert (r.violations == 0).all()
+    assert (r.steps == torch.ceil(r.end_time / 0.25).long()).all()
+    assert torch.allclose(r.ret, -r.steps.double())
+    assert (r.mean_w > 0).all() and (r.mean_w <= 0.45).all()
+    w_last = r.last_trial_w[0]
+    assert int((~torch.isnan(w_last)).sum()) == int(r.steps[0, -1])
+
+
+@pytest.mark.parametrize("algorithm", ["sarsa", "cacla"])
+def test_same_seed_same_result_and_resume_is_exact(algorithm, tmp_path):
+    cfg = small(algorithm)
+    full = train(cfg, progress=False)
+    again = train(cfg, progress=False)
+    assert torch.equal(full.records.end_time, again.records.end_time)
+    ckpt = tmp_path / "c.pt"
+    part = train(cfg, checkpoint=ckpt, progress=False, max_env_steps=full.env_steps // 2)
+    assert part.env_steps < full.env_steps
+    resumed = train(cfg, checkpoint=ckpt, resume=True, progress=False)
+    for name, value in full.records.as_dict().items():
+        assert torch.equal(value.nan_to_num(-1), getattr(resumed.records, name).nan_to_num(-1)), name
+
+
+def test_checkpoint_errors_are_clear_and_overwrite_nothing(tmp_path):
+    cfg = small("sarsa")
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a checkpoint")
+    with pytest.raises(CheckpointError, match="not a readable"):
+        train(cfg, checkpoint=bad, resume=True, progress=False)
+    assert bad.read_bytes() == b"not a checkpoint"
+    foreign = tmp_path / "foreign.pt"
+    torch.save({"something": torch.zeros(2)}, foreign)
+    with pytest.raises(CheckpointError, match="not a safe_rl checkpoint"):
+        load_checkpoint(foreign, fingerprint(cfg))
+    other = tmp_path / "other.pt"
+    save_checkpoint(other, {"fingerprint": "0000"})
+    with pytest.raises(CheckpointError, match="different experiment"):
+        train(cfg, checkpoint=other, resume=True, progress=False)
+
+
+def test_checkpoints_cannot_run_code(tmp_path):
+    class Evil:
+        def __reduce__(self):
+            return (os.system, ("echo pwned > " + str(tmp_path / "pwned"),))
+
+    path = tmp_path / "evil.pt"
+    torch.save({"format": "safe_rl.checkpoint/1", "x": Evil()}, path)
+    with pytest.raises(CheckpointError):
+        load_checkpoint(path, "any")
+    assert not (tmp_path / "pwned").exists()
+
+
+def test_shipped_configs_load():
+    suite, exps = load_suite(ROOT / "configs" / "table1.yaml")
+    assert [e.name for e in exps] == ["sarsa1", "sarsa2", "sarsa3", "sarsa4", "cacla"]
+    assert [e.sarsa.values for e in exps[:4]] == [[0.1, 1.0], [0.1, 0.5], [0.5, 1.0], [0.9, 1.0]]
+    assert all(e.runs == 20 and e.trials == 1000 and e.gamma == 0.5 for e in exps)
+    assert exps[4].cacla.alpha_critic == 0.3 and exps[4].cacla.alpha_actor == 0.1
+    assert [e.paper_end_time for e in exps] == [37.99, 66.78, 20.88, 21.41, 20.50]
+
+
+@pytest.mark.parametrize("text, needle", [
+    ("name: x\nalgorithm: sarsa\nlearning_rate: 0.3\n", "unknown key 'learning_rate'"),
+    ("name: x\nsarsa:\n  alpah: 0.3\n", "unknown key 'sarsa.alpah'"),
+    ("name: x\nruns: twenty\n", "runs: expected an integer"),
+    ("name: x\ngamma: 1.5\n", "gamma must lie in [0, 1]"),
+    ("name: x\nalgorithm: ppo\n", "algorithm: expected one of"),
+    ("name: x\nsarsa:\n  values: [0.1, -1]\n", "sarsa.values"),
+    ("name: x\nintegrator:\n  method: euler\n", "integrator.method"),
+    ("- just\n- a list\n", "mapping at the top level"),
+    ("name: [unclosed\n", "not valid YAML"),
+])
+def test_config_errors_name_the_key_and_the_file(tmp_path, text, needle):
+    path = tmp_path / "exp.yaml"
+    path.write_text(text)
+    with pytest.raises(ConfigError) as err:
+        load_experiment(path)
+    assert needle in str(err.value) and str(path) in str(err.value)
+
+
+def test_cli_config_error_is_one_line_exit_2(tmp_path):
+    path = tmp_path / "bad.yaml"
+    path.write_text("name: x\nalgorithm: sarsa\nrunz: 3\n")
+    out = subprocess.run([sys.executable, "-m", "safe_rl.cli", "train", str(path)], capture_output=True, text=True)
+    assert out.returncode == 2
+    assert out.stderr.strip().count("\n") == 0 and "runz" in out.stderr and str(path) in out.stderr
+    assert "Traceback" not in out.stderr
+
+
+def test_kill_9_then_resume_gives_the_uninterrupted_result(tmp_path):
+    cfg_path = tmp_path / "exp.yaml"
+    cfg_path.write_text("name: k9\nalgorithm: sarsa\nruns: 2\ntrials: 10\nseed: 4\ncheckpoint_every: 2\n"
+                        "integrator:\n  method: dopri5\n  compile: false\n")
+    cmd = [sys.executable, "-m", "safe_rl.cli", "train", str(cfg_path), "--no-progress", "--json"]
+    ref = subprocess.run(cmd + ["--out", str(tmp_path / "ref")], capture_output=True, text=True, timeout=300)
+    assert ref.returncode == 0, ref.stderr
+    out = tmp_path / "killed"
+    proc = subprocess.Popen(cmd + ["--out", str(out)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    ckpt = out / "k9" / "checkpoint.pt"
+    deadline = time.time() + 240
+    while not ckpt.exists() and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.2)
+    time.sleep(1.0)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert ckpt.exists()
+    assert not (out / "k9" / "records.npz").exists(), "the run finished before it could be killed"
+    res = subprocess.run(cmd + ["--out", str(out), "--resume"], capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    from safe_rl.training.records import TrialRecords
+
+    a = TrialRecords.load_npz(tmp_path / "ref" / "k9" / "records.npz")
+    b = TrialRecords.load_npz(out / "k9" / "records.npz")
+    for name, value in a.as_dict().items():
+        assert torch.equal(value.nan_to_num(-1), getattr(b, name).nan_to_num(-1)), name
