@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
-# The main job, after setting up .venv: bash scripts/main.sh [OUT_DIR]
-# For now: the constant-w base controller (w = u_max) from the start state, with a plot.
+# The main job, after setting up .venv: the paper's reproduction (Table 1, Figures 2-4).
+#   bash scripts/main.sh [OUT_DIR] [extra safe-rl reproduce flags, e.g. --quick or --resume]
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
-OUT=${1:-out}
-mkdir -p "$OUT"
-exec .venv/bin/safe-rl evaluate --system pendulum --w 0.225 --plot "$OUT/evaluate_pendulum.png"
+OUT=${1:-out/reproduction}
+shift || true
+exec .venv/bin/safe-rl reproduce --config configs/table1.yaml --out "$OUT" "$@"

@@ -59,3 +59,17 @@ def test_console_script_help_and_bad_input():
     bad = subprocess.run([sys.executable, "-m", "safe_rl.cli", "evaluate", "--w", "0.2", "--substeps", "7"],
                          capture_output=True, text=True)
     assert bad.returncode == 2 and "substeps" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_reproduce_quick_writes_table_and_figures(tmp_path):
+    """`safe-rl reproduce --quick` end to end: every artefact, zero violations."""
+    out = tmp_path / "rep"
+    assert main(["reproduce", "--quick", "--out", str(out), "--no-progress", "--workers", "1"]) == 0
+    for name in ("table1.csv", "table1.md", "fig2.png", "fig3.png", "fig4.png", "timings.json"):
+        assert (out / name).stat().st_size > 0, name
+    rows = (out / "table1.csv").read_text().splitlines()
+    assert rows[0].startswith("experiment,runs,end_time_mean")
+    assert [r.split(",")[0] for r in rows[1:]] == ["sarsa1", "sarsa2", "sarsa3", "sarsa4", "cacla"]
+    assert all(r.split(",")[-1] == "0" for r in rows[1:])  # violations
+    md = (out / "table1.md").read_text()
+    assert "constant w = 1·u_max" in md and "37.99" in md

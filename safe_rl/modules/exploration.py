@@ -41,7 +41,10 @@ class GaussianNoise(TensorDictModuleBase):
 
 
 class EpsilonGreedy(TensorDictModuleBase):
-    """Greedy index of ``action_value`` (ties broken at random), random with prob. ``ε`` per lane.
+    """Greedy index of ``action_value``, a uniformly random one with prob. ``ε`` per lane.
+
+    Ties between maximal values are broken at random (``tie_break="random"``, default) or
+    toward the lowest index (``"first"``, numpy's ``argmax``).
 
     Example:
         >>> import torch
@@ -54,8 +57,12 @@ class EpsilonGreedy(TensorDictModuleBase):
     """
 
     def __init__(self, value_key: NestedKey = "action_value", epsilon_key: NestedKey = "exploration_epsilon",
-                 action_key: NestedKey = "action", generator: torch.Generator | None = None) -> None:
+                 action_key: NestedKey = "action", generator: torch.Generator | None = None,
+                 tie_break: str = "random") -> None:
+        if tie_break not in ("random", "first"):
+            raise ValueError(f"tie_break must be 'random' or 'first', got {tie_break!r}")
         super().__init__()
+        self.tie_break = tie_break
         self.in_keys = [value_key, epsilon_key]
         self.out_keys = [action_key]
         self.value_key, self.epsilon_key, self.action_key = value_key, epsilon_key, action_key
@@ -66,7 +73,10 @@ class EpsilonGreedy(TensorDictModuleBase):
         eps = tensordict.get(self.epsilon_key).reshape(q.shape[:-1])
         u = torch.rand(q.shape, generator=self.generator, dtype=q.dtype, device=q.device)
         ties = q == q.max(-1, keepdim=True).values
-        greedy = torch.where(ties, u, -1.0).argmax(-1)  # a uniformly random maximiser
+        if self.tie_break == "random":
+            greedy = torch.where(ties, u, -1.0).argmax(-1)  # a uniformly random maximiser
+        else:
+            greedy = ties.to(torch.int8).argmax(-1)  # the first maximiser
         explore = torch.rand(eps.shape, generator=self.generator, dtype=q.dtype, device=q.device) < eps
         random_index = (u[..., 0] * q.shape[-1]).long().clamp_max(q.shape[-1] - 1)
         return tensordict.set(self.action_key, torch.where(explore, random_index, greedy))

@@ -28,8 +28,6 @@ def reproduce(suite_path: str | Path, out_dir: str | Path, *, quick: bool = Fals
     suite, configs = load_suite(suite_path)
     if quick:
         configs = quick_configs(configs)
-        for c in configs:
-            c.integrator.compile = False
     out_dir = Path(out_dir)
     start = time.perf_counter()
     timings = run_suite(configs, out_dir, resume=resume, workers=workers, progress=progress, device=device)

@@ -91,7 +91,7 @@ def build_agent(cfg: ExperimentConfig, system: ControlAffineSystem, generator: t
     q = make_rbf(system, cfg, outputs=k, lanes=lanes, init=0.0, device=device)
     q_m = TensorDictModule(q, ["observation"], ["action_value"])
     loss = SARSALoss(q_m, gamma=cfg.gamma)
-    policy = TensorDictSequential(q_m, EpsilonGreedy(generator=generator))
+    policy = TensorDictSequential(q_m, EpsilonGreedy(generator=generator, tie_break=cfg.sarsa.tie_break))
     return Agent(cfg, policy, loss, {"qvalue": q})
 
 

@@ -32,6 +32,7 @@ class SarsaConfig:
     epsilon_start: float = 0.1  # ε-greedy exploration at trial 1 ...
     epsilon_end: float = 0.0  # ... linearly to this at the last trial
     values: list[float] = field(default_factory=lambda: [0.5, 1.0])  # the two w, in units of system.param_unit
+    tie_break: Literal["random", "first"] = "random"  # greedy ties (all of Q starts at 0): random or lowest index
 
     def validate(self) -> None:
         _check(0 < self.alpha <= 1, "alpha", "must lie in (0, 1]")
@@ -109,9 +110,13 @@ class ExperimentConfig:
                 raise ValueError(f"{name}.{err}") from None
 
     def quick(self, runs: int = 2, trials: int = 5) -> ExperimentConfig:
-        """A few runs × a few trials of the same experiment (smoke tests)."""
+        """A few runs × a few trials of the same experiment (smoke tests).
+
+        It integrates eagerly with dopri5, the cheapest choice when nothing is compiled.
+        """
         return dataclasses.replace(self, runs=min(self.runs, runs), trials=trials,
-                                   checkpoint_every=min(self.checkpoint_every, 2))
+                                   checkpoint_every=min(self.checkpoint_every, 2),
+                                   integrator=IntegratorConfig(method="dopri5", compile=False))
 
 
 @dataclass
