@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import multiprocessing as mp
 import os
@@ -96,4 +95,4 @@ def load_records(out_dir: str | Path, configs: list[ExperimentConfig]) -> dict[s
 
 def quick_configs(configs: list[ExperimentConfig], runs: int = 2, trials: int = 5) -> list[ExperimentConfig]:
     """The ``--quick`` variant of each experiment."""
-    return [dataclasses.replace(c.quick(runs, trials)) for c in configs]
+    return [c.quick(runs, trials) for c in configs]

@@ -222,7 +222,7 @@ def load_suite(path: str | Path) -> tuple[SuiteConfig, list[ExperimentConfig]]:
     try:
         suite = _build(SuiteConfig, _read_yaml(path))
     except ConfigError as err:
-        raise ConfigError(f"{path}: {err}") from None if not str(err).startswith(str(path)) else None
+        raise ConfigError(f"{path}: {err}") from None
     if not suite.experiments:
         raise ConfigError(f"{path}: experiments must name at least one experiment file")
     return suite, [load_experiment(path.parent / name) for name in suite.experiments]

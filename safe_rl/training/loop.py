@@ -53,12 +53,11 @@ def fingerprint(cfg: ExperimentConfig) -> str:
 def make_training_env(cfg: ExperimentConfig, device):
     """The constrained env of an experiment (discrete parameters for SARSA)."""
     values = None
-    system_unit = None
     if cfg.algorithm == "sarsa":
         from safe_rl.systems.registry import make_system
 
-        system_unit = make_system(cfg.system, **cfg.system_params).param_unit
-        values = [v * system_unit for v in cfg.sarsa.values]
+        unit = make_system(cfg.system, **cfg.system_params).param_unit
+        values = [v * unit for v in cfg.sarsa.values]
     return make_env(cfg.system, num_envs=cfg.runs, integrator=dataclasses.replace(cfg.integrator),
                     device=device, discrete_values=values, **cfg.system_params)
 
