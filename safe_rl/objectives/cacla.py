@@ -8,12 +8,10 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule
 from tensordict.utils import NestedKey
-from torchrl.objectives import LossModule
-
-from safe_rl.objectives.linear import add_outer, learn_mask, rbf_of, reduce
+from safe_rl.objectives.linear import TD0Loss, add_outer, learn_mask, rbf_of, reduce
 
 
-class CACLALoss(LossModule):
+class CACLALoss(TD0Loss):
     """Critic TD(0) and the CACLA actor rule.
 
     * ``δ = r + γ·V(s')·(1 − terminated) − V(s)`` (eq. 4);
@@ -66,18 +64,9 @@ class CACLALoss(LossModule):
 
     def __init__(self, actor_network: TensorDictModule, value_network: TensorDictModule, *,
                  gamma: float, reduction: str = "sum") -> None:
-        if not 0 <= gamma <= 1:
-            raise ValueError(f"gamma must lie in [0, 1], got {gamma!r}")
-        super().__init__()
-        self._tensor_keys = self._AcceptedKeys()
+        super().__init__(gamma=gamma, reduction=reduction)
         self.actor_network = actor_network
         self.value_network = value_network
-        self.gamma = float(gamma)
-        self.reduction = reduction
-        reduce(torch.zeros(1), reduction)  # validate
-
-    def _forward_value_estimator_keys(self, **kwargs) -> None:
-        """No value estimator: TD(0) targets are computed here."""
 
     def _value(self, td: TensorDictBase) -> torch.Tensor:
         return self.value_network(td.select(*self.value_network.in_keys).clone(False)).get(self.tensor_keys.state_value)

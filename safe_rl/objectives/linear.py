@@ -10,8 +10,25 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule
+from torchrl.objectives import LossModule
 
 from safe_rl.modules.rbf import RBFNetwork
+
+
+class TD0Loss(LossModule):
+    """What CACLA and SARSA share: a checked discount, a reduction, no value estimator."""
+
+    def __init__(self, *, gamma: float, reduction: str) -> None:
+        if not 0 <= gamma <= 1:
+            raise ValueError(f"gamma must lie in [0, 1], got {gamma!r}")
+        reduce(torch.zeros(1), reduction)  # validates the name
+        super().__init__()
+        self._tensor_keys = self._AcceptedKeys()
+        self.gamma = float(gamma)
+        self.reduction = reduction
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        """No value estimator: TD(0) targets are computed by the loss itself."""
 
 
 def rbf_of(module) -> RBFNetwork | None:

@@ -8,12 +8,10 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule
 from tensordict.utils import NestedKey
-from torchrl.objectives import LossModule
-
-from safe_rl.objectives.linear import add_outer, learn_mask, rbf_of, reduce
+from safe_rl.objectives.linear import TD0Loss, add_outer, learn_mask, rbf_of, reduce
 
 
-class SARSALoss(LossModule):
+class SARSALoss(TD0Loss):
     """``δ = r + γ·Q(s', a')·(1 − terminated) − Q(s, a)`` and ``loss_qvalue = ½·δ²``.
 
     ``a`` is ``tensordict["action"]`` and ``a'`` is ``tensordict["next", "action"]``: the action
@@ -51,17 +49,8 @@ class SARSALoss(LossModule):
     default_keys = _AcceptedKeys
 
     def __init__(self, qvalue_network: TensorDictModule, *, gamma: float, reduction: str = "sum") -> None:
-        if not 0 <= gamma <= 1:
-            raise ValueError(f"gamma must lie in [0, 1], got {gamma!r}")
-        super().__init__()
-        self._tensor_keys = self._AcceptedKeys()
+        super().__init__(gamma=gamma, reduction=reduction)
         self.qvalue_network = qvalue_network
-        self.gamma = float(gamma)
-        self.reduction = reduction
-        reduce(torch.zeros(1), reduction)
-
-    def _forward_value_estimator_keys(self, **kwargs) -> None:
-        """No value estimator: TD(0) targets are computed here."""
 
     def _q(self, td: TensorDictBase, action: torch.Tensor) -> torch.Tensor:
         q = self.qvalue_network(td.select(*self.qvalue_network.in_keys).clone(False)).get(self.tensor_keys.action_value)

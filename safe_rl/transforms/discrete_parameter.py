@@ -31,7 +31,7 @@ class DiscreteParameter(Transform):
         ...     Compose(LyapunovConstraint(p), DiscreteParameter([0.1 * 0.225, 0.225])))
         >>> td = env.reset()
         >>> td["action"] = torch.tensor([0, 1])
-        >>> env.step(td)["next", "applied_param"].squeeze(-1).tolist()
+        >>> [round(w, 6) for w in env.step(td)["next", "applied_param"].squeeze(-1).tolist()]
         [0.0225, 0.225]
     """
 

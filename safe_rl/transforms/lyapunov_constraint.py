@@ -32,7 +32,8 @@ def sanitize_param(action: torch.Tensor, low: float, high: float, fallback: floa
 
     Example:
         >>> import torch
-        >>> w, c = sanitize_param(torch.tensor([[float("nan")], [-1.0], [0.2], [9.0]]), 0.01, 0.45, 0.225)
+        >>> a = torch.tensor([[float("nan")], [-1.0], [0.2], [9.0]], dtype=torch.float64)
+        >>> w, c = sanitize_param(a, 0.01, 0.45, 0.225)
         >>> w.squeeze(-1).tolist(), c.squeeze(-1).tolist()
         ([0.225, 0.01, 0.2, 0.45], [True, True, False, True])
     """
