@@ -67,6 +67,9 @@ class CACLALoss(TD0Loss):
         super().__init__(gamma=gamma, reduction=reduction)
         self.actor_network = actor_network
         self.value_network = value_network
+        critic, actor = rbf_of(value_network), rbf_of(actor_network)
+        # actor and critic on the same grid share φ(s) in sgd_step (decided once, not per step)
+        self._shared_features = critic is not None and actor is not None and _same_grid(actor, critic)
 
     def _value(self, td: TensorDictBase) -> torch.Tensor:
         return self.value_network(td.select(*self.value_network.in_keys).clone(False)).get(self.tensor_keys.state_value)
@@ -113,7 +116,7 @@ class CACLALoss(TD0Loss):
         not_terminal = (~nxt.get(k.terminated)).to(v.dtype)
         delta = nxt.get(k.reward) + self.gamma * not_terminal * v_next - v  # (N, 1)
         mask = learn_mask(tensordict, k.learn, delta)
-        phi_a = phi if actor.num_centers == critic.num_centers and _same_grid(actor, critic) else actor.features(obs)
+        phi_a = phi if self._shared_features else actor.features(obs)
         mean = actor.readout(phi_a)
         action = tensordict.get(k.action).to(mean.dtype)
         positive = (delta > 0).to(mean.dtype) * mask
@@ -125,4 +128,6 @@ class CACLALoss(TD0Loss):
 
 def _same_grid(a, b) -> bool:
     """Whether two RBF networks share centres and widths (then ``φ`` is computed once)."""
+    if a.num_centers != b.num_centers or a.periods != b.periods or a.normalize != b.normalize:
+        return False
     return all(torch.equal(getattr(a, n), getattr(b, n)) for n, _ in a.named_buffers())
