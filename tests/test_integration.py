@@ -121,3 +121,55 @@ def test_taper_changes_end_times_by_milliseconds_only():
         hard = reference.constant_w_end_time(f * U_MAX, rtol=1e-9, atol=1e-11, taper=False)
         soft = reference.constant_w_end_time(f * U_MAX, rtol=1e-9, atol=1e-11, taper=True)
         assert abs(hard - soft) < 0.005
+
+
+def _pendulum_lanes(n: int = 8, seed: int = 5):
+    """Random states and parameters; lane 0 enters the goal inside the interval, lane 1 starts in it."""
+    gen = torch.Generator().manual_seed(seed)
+    x = torch.stack([torch.rand(n, generator=gen) * 2 * math.pi - math.pi,
+                     torch.rand(n, generator=gen) * 4 - 2], -1).double()
+    x[:2] = torch.tensor([[0.0035, -0.011], [0.004, 0.0]], dtype=torch.float64)
+    w = (torch.rand(n, 1, generator=gen) * 0.4 + 0.02).double()
+    return x, w
+
+
+def test_pendulum_column_form_equals_tensor_form():
+    """The fused column path computes exactly what the (N, 2) path computes."""
+    p = Pendulum()
+    x, w = _pendulum_lanes()
+    prepared = p.prepare_param(w)
+    cols = tuple(x.split(1, -1))
+    assert torch.equal(torch.cat(p.closed_loop_columns(cols, prepared), -1), p.closed_loop_prepared(x, prepared))
+    assert torch.equal(p.goal_event_columns(cols), p.goal_event(x))
+    # the base class's adapters (what a user system without column overrides gets)
+    from safe_rl.systems.base import ControlAffineSystem
+    generic = ControlAffineSystem.closed_loop_columns(p, cols, prepared)
+    assert torch.equal(torch.cat(generic, -1), p.closed_loop_prepared(x, prepared))
+    assert torch.equal(ControlAffineSystem.goal_event_columns(p, cols), p.goal_event(x))
+
+
+def test_rk4_columns_and_branch_free_refinement_equal_the_plain_path():
+    """Column rhs vs adapted tensor rhs, and refinement run every interval vs only on a hit."""
+    import functools
+
+    from safe_rl.integration.rk4 import rk4_refine
+
+    p = Pendulum()
+    x, w = _pendulum_lanes()
+    prepared = p.prepare_param(w)
+    plain = integrate_rk4(p.closed_loop_prepared, x, prepared, 0.25, event=p.goal_event, substeps=40, chunk=10)
+    assert plain.hit[:2].all() and not plain.hit[2:].any()
+    assert 0 < plain.hit_time[0] < 0.25 and plain.hit_time[1] == 0
+    h = 0.25 / 40
+    refine = functools.partial(rk4_refine, p.goal_event_columns, h, 0.25)
+    cols = integrate_rk4(p.closed_loop_columns, x, prepared, 0.25, event=p.goal_event_columns, substeps=40,
+                         chunk=10, refine_fn=refine, columns=True)
+    assert torch.equal(cols.hit, plain.hit)
+    assert torch.allclose(cols.x, plain.x, atol=1e-14, rtol=0)
+    assert torch.allclose(cols.hit_time, plain.hit_time, atol=1e-14, rtol=0)
+    # the env's integrator (columns from the system) agrees with the same reference
+    integ = Integrator(p.closed_loop_prepared, p.goal_event, 0.25, IntegratorConfig(method="rk4", chunk=10),
+                       prepare=p.prepare_param, rhs_columns=p.closed_loop_columns,
+                       event_columns=p.goal_event_columns)
+    r = integ(x, w)
+    assert torch.allclose(r.x, plain.x, atol=1e-14, rtol=0) and torch.equal(r.hit, plain.hit)

@@ -60,7 +60,8 @@ class CLFEnv(EnvBase):
         self.max_steps = max_steps
         self.dtype = dtype
         self.integrator = Integrator(system.closed_loop_prepared, system.goal_event, self.dt, integrator,
-                                     prepare=system.prepare_param)
+                                     prepare=system.prepare_param, rhs_columns=system.closed_loop_columns,
+                                     event_columns=system.goal_event_columns)
         self._make_specs()
 
     # ---- specs ------------------------------------------------------------------------------

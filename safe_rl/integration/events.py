@@ -31,7 +31,12 @@ class IntervalResult:
 
 
 def hermite(x0, f0, x1, f1, h, s):
-    """Cubic Hermite interpolant at fractions ``s`` (shape ``(N, 1)``) of a step."""
+    """Cubic Hermite interpolant at fractions ``s`` (shape ``(N, 1)``) of a step.
+
+    The states may be ``(N, n)`` tensors or tuples of ``(N, 1)`` columns (the result matches).
+    """
+    if isinstance(x0, tuple):
+        return tuple(hermite(a, b, c, d, h, s) for a, b, c, d in zip(x0, f0, x1, f1))
     s2 = s * s
     s3 = s2 * s
     return ((2 * s3 - 3 * s2 + 1) * x0 + (s3 - 2 * s2 + s) * h * f0

@@ -10,7 +10,7 @@ import torch
 
 from safe_rl.integration.dopri5 import dopri5_attempt, integrate_dopri5
 from safe_rl.integration.events import IntervalResult
-from safe_rl.integration.rk4 import integrate_rk4, rk4_chunk
+from safe_rl.integration.rk4 import as_columns, event_as_columns, integrate_rk4, rk4_chunk, rk4_refine
 
 Method = Literal["dopri5", "rk4"]
 
@@ -58,7 +58,8 @@ class Integrator:
     """
 
     def __init__(self, rhs: Callable, event: Callable | None, duration: float,
-                 config: IntegratorConfig | None = None, prepare: Callable | None = None) -> None:
+                 config: IntegratorConfig | None = None, prepare: Callable | None = None, *,
+                 rhs_columns: Callable | None = None, event_columns: Callable | None = None) -> None:
         self.config = config or IntegratorConfig()
         self.config.validate()
         if not duration > 0:
@@ -66,8 +67,15 @@ class Integrator:
         self.rhs, self.event, self.duration = rhs, event, float(duration)
         self.prepare = prepare  # per-interval precomputation of the held parameter
         c = self.config
-        if c.method == "rk4":
-            step = functools.partial(rk4_chunk, rhs, event, self.duration / c.substeps, c.chunk)
+        self._refine = None
+        if c.method == "rk4":  # rk4 runs on state columns (see safe_rl.integration.rk4)
+            self.rhs = rhs_columns or as_columns(rhs)
+            self.event = event_columns or (event_as_columns(event) if event is not None else None)
+            h = self.duration / c.substeps
+            step = functools.partial(rk4_chunk, self.rhs, self.event, h, c.chunk)
+            if c.compile and self.event is not None:
+                refine = functools.partial(rk4_refine, self.event, h, self.duration)
+                self._refine = torch.compile(refine, dynamic=False)
         else:
             step = functools.partial(dopri5_attempt, rhs, event, c.rtol, c.atol)
         self._step = torch.compile(step, dynamic=False) if c.compile else step
@@ -75,13 +83,16 @@ class Integrator:
     def __call__(self, x: torch.Tensor, w: torch.Tensor, h0: torch.Tensor | None = None) -> IntervalResult:
         """Integrate one interval from ``x`` (``(N, n)``) with ``w`` (``(N, p)``) held.
 
-        With ``prepare``, ``rhs`` receives ``prepare(w)`` instead of ``w``.
+        With ``prepare``, ``rhs`` receives ``prepare(w)`` instead of ``w``. For ``rk4`` a
+        ``rhs_columns``/``event_columns`` pair (the same functions on tuples of ``(N, 1)``
+        state columns) lets a compiled chunk fuse into one loop; without it the tensor forms
+        are adapted.
         """
         c = self.config
         if self.prepare is not None:
             w = self.prepare(w)
         if c.method == "rk4":
             return integrate_rk4(self.rhs, x, w, self.duration, event=self.event, substeps=c.substeps,
-                                 chunk=c.chunk, chunk_fn=self._step)
+                                 chunk=c.chunk, chunk_fn=self._step, refine_fn=self._refine, columns=True)
         return integrate_dopri5(self.rhs, x, w, self.duration, event=self.event, rtol=c.rtol,
                                 atol=c.atol, h0=h0, attempt_fn=self._step)

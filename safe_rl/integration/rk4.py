@@ -1,7 +1,12 @@
-"""Fixed-step classical Runge–Kutta (RK4) over one decision interval.
+"""Fixed-step classical Runge–Kutta (RK4) over one decision interval, in column form.
 
 The interval is split into ``substeps`` equal steps, run in chunks of ``chunk`` unrolled steps
 so that one ``torch.compile``-d chunk covers many small tensor operations in one call.
+
+The state travels as a tuple of ``(N, 1)`` columns rather than one ``(N, n)`` tensor: with no
+``torch.cat`` between stages, inductor fuses a whole chunk (every stage, the event test and the
+bookkeeping) into one loop over lanes, which is what makes a compiled interval cheap. A
+right-hand side written for ``(N, n)`` tensors is adapted with :func:`as_columns`.
 """
 
 from __future__ import annotations
@@ -12,61 +17,105 @@ import torch
 
 from safe_rl.integration.events import IntervalResult, detect_entry, first_crossing
 
-Rhs = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+Columns = tuple[torch.Tensor, ...]  # one (N, 1) tensor per state dimension
+ColumnRhs = Callable[[Columns, torch.Tensor], Columns]
+ColumnEvent = Callable[[Columns], torch.Tensor]  # (N,) ≤ 0 inside the goal
 
 
-def rk4_chunk(rhs: Rhs, event: Callable | None, h: float, steps: int, x, k1, w, t, hit, seg_x0, seg_f0,
-              seg_x1, seg_f1, seg_t):
+def as_columns(rhs: Callable[[torch.Tensor, torch.Tensor], torch.Tensor]) -> ColumnRhs:
+    """Adapt ``rhs(x (N, n), w) -> (N, n)`` to the column form (correct, but not fused)."""
+
+    def rhs_columns(cols: Columns, w: torch.Tensor) -> Columns:
+        return tuple(rhs(torch.cat(cols, -1), w).split(1, -1))
+
+    return rhs_columns
+
+
+def event_as_columns(event: Callable[[torch.Tensor], torch.Tensor]) -> ColumnEvent:
+    """Adapt ``event(x (N, n)) -> (N,)`` to the column form."""
+    return lambda cols: event(torch.cat(cols, -1))
+
+
+def _axpy(x: Columns, a: float, k: Columns) -> Columns:
+    return tuple(xi + a * ki for xi, ki in zip(x, k))
+
+
+def _where(mask: torch.Tensor, a: Columns, b: Columns) -> Columns:
+    return tuple(torch.where(mask, ai, bi) for ai, bi in zip(a, b))
+
+
+def rk4_chunk(rhs: ColumnRhs, event: ColumnEvent | None, h: float, steps: int, x: Columns, w, t, hit,
+              seg_x0: Columns, seg_f0: Columns, seg_x1: Columns, seg_f1: Columns, seg_t):
     """``steps`` RK4 steps of size ``h`` for ``ẋ = rhs(x, w)``, branch-free (compilable).
 
     The step in which a lane first enters the goal is recorded (``seg_*``: its start and end
-    states and vector fields and its start time) for :func:`first_crossing` to refine later.
-    Shapes: ``x, k1, seg_x*, seg_f*`` are ``(N, n)``; ``t, seg_t`` ``(N, 1)``; ``hit`` bool
-    ``(N, 1)``.
+    states and vector fields and its start time) for :func:`rk4_refine`. ``t, seg_t`` are
+    ``(N, 1)``; ``hit`` is bool ``(N, 1)``.
     """
-    h_t = torch.full_like(t, h)
+    k1 = rhs(x, w)
     g0 = event(x).unsqueeze(-1) if event is not None else None
+    h_t = torch.full_like(t, h)
     for _ in range(steps):
-        k2 = rhs(x + (0.5 * h) * k1, w)
-        k3 = rhs(x + (0.5 * h) * k2, w)
-        k4 = rhs(x + h * k3, w)
-        x_new = x + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
+        k2 = rhs(_axpy(x, 0.5 * h, k1), w)
+        k3 = rhs(_axpy(x, 0.5 * h, k2), w)
+        k4 = rhs(_axpy(x, h, k3), w)
+        x_new = tuple(xi + (h / 6.0) * (a + 2 * b + 2 * c + d) for xi, a, b, c, d in zip(x, k1, k2, k3, k4))
         k_new = rhs(x_new, w)
         if event is not None:
             new = detect_entry(event, x, k1, x_new, k_new, h_t, g0) & ~hit
-            seg_x0, seg_f0 = torch.where(new, x, seg_x0), torch.where(new, k1, seg_f0)
-            seg_x1, seg_f1 = torch.where(new, x_new, seg_x1), torch.where(new, k_new, seg_f1)
+            seg_x0, seg_f0 = _where(new, x, seg_x0), _where(new, k1, seg_f0)
+            seg_x1, seg_f1 = _where(new, x_new, seg_x1), _where(new, k_new, seg_f1)
             seg_t = torch.where(new, t, seg_t)
             hit = hit | new
             g0 = event(x_new).unsqueeze(-1)
         x, k1, t = x_new, k_new, t + h
-    return x, k1, t, hit, seg_x0, seg_f0, seg_x1, seg_f1, seg_t
+    return x, t, hit, seg_x0, seg_f0, seg_x1, seg_f1, seg_t
 
 
-def integrate_rk4(rhs: Rhs, x0: torch.Tensor, w: torch.Tensor, duration: float, *,
+def rk4_refine(event: ColumnEvent, h: float, duration: float, x: Columns, hit, seg_x0: Columns,
+               seg_f0: Columns, seg_x1: Columns, seg_f1: Columns, seg_t):
+    """Locate the entry inside each hit lane's recorded step; branch-free over all lanes.
+
+    Returns the state at the interval's end (non-hit lanes) or at the entry (hit lanes), and
+    the entry time from the interval start (``duration`` for non-hit lanes), ``(N, 1)``.
+    """
+    h_t = torch.full_like(seg_t, h)
+    g0 = event(seg_x0).unsqueeze(-1)
+    _, s_hit, x_at = first_crossing(event, seg_x0, seg_f0, seg_x1, seg_f1, h_t, g0)
+    hit_time = torch.where(hit, seg_t + s_hit * h, torch.full_like(seg_t, duration))
+    return _where(hit, x_at, x), hit_time
+
+
+def integrate_rk4(rhs: ColumnRhs | Callable, x0: torch.Tensor, w: torch.Tensor, duration: float, *,
                   event: Callable | None = None, substeps: int = 40, chunk: int = 5,
-                  chunk_fn: Callable | None = None) -> IntervalResult:
-    """Integrate every lane of ``x0`` over ``[0, duration]`` with ``w`` held.
+                  chunk_fn: Callable | None = None, refine_fn: Callable | None = None,
+                  columns: bool = False) -> IntervalResult:
+    """Integrate every lane of ``x0`` (``(N, n)``) over ``[0, duration]`` with ``w`` held.
 
-    ``chunk_fn`` may be a compiled ``functools.partial(rk4_chunk, rhs, event, h, chunk)``; it
-    must match ``substeps`` and ``chunk``. A lane stops at its goal entry (its state is the one
-    at the located crossing).
+    ``rhs`` and ``event`` take ``(N, n)`` tensors, or columns when ``columns=True``.
+    ``chunk_fn``/``refine_fn`` may be compiled ``functools.partial``s of :func:`rk4_chunk`
+    (with ``h = duration / substeps`` and ``chunk``) and :func:`rk4_refine`; with a
+    ``refine_fn`` the refinement runs every interval (branch-free), without one only when a
+    lane entered the goal. A lane stops at its goal entry (its state is the one at the
+    located crossing).
     """
     if substeps < 1 or chunk < 1 or substeps % chunk:
         raise ValueError(f"substeps ({substeps}) must be a positive multiple of chunk ({chunk})")
+    if not columns:
+        rhs = as_columns(rhs)
+        event = event_as_columns(event) if event is not None else None
     h = duration / substeps
-    x = x0
-    k1 = rhs(x, w)
-    t = torch.zeros(x.shape[0], 1, dtype=x.dtype, device=x.device)
+    x = tuple(x0.split(1, -1))
+    t = torch.zeros(x0.shape[0], 1, dtype=x0.dtype, device=x0.device)
     hit = torch.zeros_like(t, dtype=torch.bool)
-    seg = (x, k1, x, k1, t)
+    zeros = tuple(torch.zeros_like(t) for _ in x)
+    seg = (zeros, zeros, zeros, zeros, torch.zeros_like(t))
     fn = chunk_fn or (lambda *a: rk4_chunk(rhs, event, h, chunk, *a))
     for _ in range(substeps // chunk):
-        x, k1, t, hit, *seg = fn(x, k1, w, t, hit, *seg)
+        x, t, hit, *seg = fn(x, w, t, hit, *seg)
     hit_time = torch.full_like(t, duration)
-    if event is not None and bool(hit.any()):  # refine the rare entries once per interval
-        g0 = event(seg[0]).unsqueeze(-1)
-        _, s_hit, x_at = first_crossing(event, *seg[:4], torch.full_like(t, h), g0)
-        x = torch.where(hit, x_at, x)
-        hit_time = torch.where(hit, seg[4] + s_hit * h, hit_time)
-    return IntervalResult(x=x, hit=hit.squeeze(-1), hit_time=hit_time.squeeze(-1), attempts=substeps)
+    if event is not None and (refine_fn is not None or bool(hit.any())):
+        refine = refine_fn or (lambda *a: rk4_refine(event, h, duration, *a))
+        x, hit_time = refine(x, hit, *seg)
+    return IntervalResult(x=torch.cat(x, -1), hit=hit.squeeze(-1), hit_time=hit_time.squeeze(-1),
+                          attempts=substeps)

@@ -157,3 +157,16 @@ class ControlAffineSystem(ABC):
     def closed_loop_prepared(self, x: torch.Tensor, prepared: torch.Tensor) -> torch.Tensor:
         """``closed_loop`` taking ``prepare_param(w)``; what the integrator evaluates per stage."""
         return self.closed_loop(x, prepared)
+
+    def closed_loop_columns(self, cols: tuple[torch.Tensor, ...], prepared: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """``closed_loop_prepared`` on a tuple of ``(N, 1)`` state columns (what RK4 evaluates).
+
+        The default concatenates and splits, which is correct for any system. Overriding it
+        with column arithmetic (no ``torch.cat``) lets a compiled RK4 chunk fuse into a single
+        loop over lanes, several times cheaper per interval (see :class:`Pendulum`).
+        """
+        return tuple(self.closed_loop_prepared(torch.cat(cols, -1), prepared).split(1, -1))
+
+    def goal_event_columns(self, cols: tuple[torch.Tensor, ...]) -> torch.Tensor:
+        """``goal_event`` on a tuple of ``(N, 1)`` state columns; returns ``(N,)``."""
+        return self.goal_event(torch.cat(cols, -1))

@@ -197,8 +197,11 @@ class Pendulum(ControlAffineSystem):
         (measured in the tests), but an adaptive integrator no longer has to resolve
         thousands of switches while the state slides along ``M = M_top``.
         """
-        theta = torch.remainder(x[..., THETA:THETA + 1] + math.pi, 2 * math.pi) - math.pi
-        theta_dot = x[..., THETA_DOT:THETA_DOT + 1]
+        return self._control(x[..., THETA:THETA + 1], x[..., THETA_DOT:THETA_DOT + 1], prepared)
+
+    def _control(self, theta_raw: torch.Tensor, theta_dot: torch.Tensor, prepared: torch.Tensor) -> torch.Tensor:
+        """``controller_prepared`` on the two state columns (``θ`` not yet wrapped)."""
+        theta = torch.remainder(theta_raw + math.pi, 2 * math.pi) - math.pi
         u_max = self.params.u_max
         excess = self._a * (1.0 + torch.cos(theta)) + 0.5 * theta_dot**2 - self.energy_top
         pump = self.mea(theta, theta_dot, prepared[..., 0:1], prepared).clamp(-u_max, u_max)
@@ -216,9 +219,19 @@ class Pendulum(ControlAffineSystem):
 
     def closed_loop_prepared(self, x: torch.Tensor, prepared: torch.Tensor) -> torch.Tensor:
         """``closed_loop`` with ``(w, φ, ε)`` precomputed (what the integrator evaluates)."""
-        u = self.controller_prepared(x, prepared)
-        theta_ddot = self._a * torch.sin(x[..., THETA:THETA + 1]) + self._b * u
-        return torch.cat((x[..., THETA_DOT:THETA_DOT + 1], theta_ddot), -1)
+        return torch.cat(self.closed_loop_columns((x[..., THETA:THETA + 1], x[..., THETA_DOT:THETA_DOT + 1]),
+                                                  prepared), -1)
+
+    def closed_loop_columns(self, cols: tuple[torch.Tensor, ...], prepared: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """``(θ̇, (g/l) sin θ + u/(m l²))`` on the columns ``(θ, θ̇)``: no ``cat``, so it fuses."""
+        theta, theta_dot = cols
+        u = self._control(theta, theta_dot, prepared)
+        return theta_dot, self._a * torch.sin(theta) + self._b * u
+
+    def goal_event_columns(self, cols: tuple[torch.Tensor, ...]) -> torch.Tensor:
+        """``goal_event`` on the columns ``(θ, θ̇)``."""
+        theta = torch.remainder(cols[THETA] + math.pi, 2 * math.pi) - math.pi
+        return (theta**2 + cols[THETA_DOT] ** 2 - self.params.goal_radius**2).squeeze(-1)
 
     def start_state(self, batch: int, *, dtype: torch.dtype = torch.float64, device: torch.device | str = "cpu") -> torch.Tensor:
         """Hanging down at rest, ``(π, 0)`` wrapped to ``(-π, 0)``."""
