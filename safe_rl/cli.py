@@ -76,6 +76,63 @@ def _reproduce(args: argparse.Namespace) -> int:
     return 0
 
 
+def _bound(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    import numpy as np
+
+    from safe_rl.bounds import Bound, price_of_safety
+
+    rows = price_of_safety(args.system, grid=args.grid)
+    for path in args.records:
+        path = Path(path)
+        if not path.is_file():
+            raise ValueError(f"--records: no such file {path}")
+        try:
+            with np.load(path, allow_pickle=False) as data:
+                end = np.asarray(data["end_time"], dtype=np.float64)
+        except (OSError, KeyError, ValueError) as err:
+            raise ValueError(f"--records: {path} is not a records file of safe-rl train ({err})") from None
+        last = end[:, -1]
+        rows.append(Bound(f"learner {path.parent.name}, trial {end.shape[1]} (mean of {end.shape[0]} runs)",
+                          float(np.nanmean(last)), "achieved", f"std {np.nanstd(last):.3f} s"))
+    if args.json:
+        print(json.dumps([r.__dict__ for r in rows]))
+        return 0
+    print(f"price of safety, {args.system}: end-time from the start state to the goal")
+    width = max(len(r.label) for r in rows)
+    for r in rows:
+        print(f"  {r.label:<{width}}  {r.end_time:9.4f} s  {r.kind:<11}  {r.detail}")
+    return 0
+
+
+def _plot(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from safe_rl.reproduction.report import plot_learning_curve
+    from safe_rl.training.records import TrialRecords
+
+    refs = []
+    for item in args.ref:
+        label, sep, value = item.rpartition("=")
+        try:
+            refs.append((label, float(value)))
+        except ValueError:
+            raise ValueError(f"--ref expects LABEL=SECONDS, got {item!r}") from None
+        if not sep or not label:
+            raise ValueError(f"--ref expects LABEL=SECONDS, got {item!r}")
+    path = Path(args.records)
+    try:
+        records = TrialRecords.load_npz(path)
+    except (OSError, KeyError, ValueError) as err:
+        raise ValueError(f"{path} is not a records file of safe-rl train ({err})") from None
+    plot_learning_curve(records, args.out, args.title or path.parent.name, refs)
+    s = records.summary()
+    print(f"{args.out}: {s['runs']} runs x {records.end_time.shape[1]} trials, last trial {s['mean']:.3f} s, "
+          f"violations {s['violations']}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser (exposed for the docs and the tests)."""
     from safe_rl.systems import SYSTEMS
@@ -111,6 +168,22 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--workers", type=int, default=None, help="parallel experiment processes (default: cores)")
     rp.add_argument("--no-progress", action="store_true", help="no progress bars")
     rp.set_defaults(func=_reproduce)
+
+    bd = sub.add_parser("bound", help="the price of safety: time-optimal bound against the safe controllers")
+    bd.add_argument("--system", default="pendulum", choices=sorted(SYSTEMS))
+    bd.add_argument("--grid", type=int, default=16, help="constant parameters scanned (then refined)")
+    bd.add_argument("--records", nargs="*", default=[], metavar="NPZ",
+                    help="records.npz files of safe-rl train: add each learner's last-trial end-time")
+    bd.add_argument("--json", action="store_true", help="print the rows as JSON")
+    bd.set_defaults(func=_bound)
+
+    pl = sub.add_parser("plot", help="learning curve (min/mean/max end-time per trial) of a records file")
+    pl.add_argument("records", help="records.npz written by safe-rl train")
+    pl.add_argument("--out", required=True, help="PNG to write")
+    pl.add_argument("--title", default=None)
+    pl.add_argument("--ref", action="append", default=[], metavar="LABEL=SECONDS",
+                    help="a horizontal reference line (repeatable), e.g. 'best constant w=2.91'")
+    pl.set_defaults(func=_plot)
     return parser
 
 

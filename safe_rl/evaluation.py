@@ -37,8 +37,10 @@ class RolloutSummary:
 
 
 def rollout_constant(system: str, w: float, *, integrator: IntegratorConfig | None = None,
-                     device: str = "cpu", max_steps: int | None = None) -> RolloutSummary:
+                     device: str = "cpu", max_steps: int | None = None, **system_kwargs) -> RolloutSummary:
     """One trial from the start state with the agent always sending ``w``.
+
+    ``system_kwargs`` reach the system's constructor (e.g. ``damping=0.05`` for the pendulum).
 
     Example:
         >>> from safe_rl.evaluation import rollout_constant
@@ -46,7 +48,7 @@ def rollout_constant(system: str, w: float, *, integrator: IntegratorConfig | No
         >>> 18.5 < s.end_time < 19.5, s.violations
         (True, 0)
     """
-    env = make_env(system, num_envs=1, integrator=integrator, device=device, max_steps=max_steps)
+    env = make_env(system, num_envs=1, integrator=integrator, device=device, max_steps=max_steps, **system_kwargs)
     sys_ = env.base_env.system
     td = env.reset()
     action = torch.full((1, 1), float(w), dtype=env.base_env.dtype, device=device)

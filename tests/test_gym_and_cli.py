@@ -73,3 +73,25 @@ def test_reproduce_quick_writes_table_and_figures(tmp_path):
     assert all(r.split(",")[-1] == "0" for r in rows[1:])  # violations
     md = (out / "table1.md").read_text()
     assert "constant w = 1·u_max" in md and "37.99" in md
+
+
+def test_plot_cli_writes_a_learning_curve(tmp_path, capsys):
+    import torch
+
+    from safe_rl.cli import main
+    from safe_rl.training.records import TrialRecords
+
+    rec = TrialRecords.empty(3, 4, 10, "cpu")
+    rec.end_time[:] = torch.tensor([5.0, 4.0, 3.0, 2.5], dtype=torch.float64)
+    path = tmp_path / "run" / "records.npz"
+    path.parent.mkdir()
+    rec.save_npz(path)
+    png = tmp_path / "curve.png"
+    assert main(["plot", str(path), "--out", str(png), "--ref", "best constant w=2.91"]) == 0
+    assert png.stat().st_size > 1000 and "last trial 2.500 s" in capsys.readouterr().out
+    assert main(["plot", str(path), "--out", str(png), "--ref", "no-number"]) == 2
+    assert "LABEL=SECONDS" in capsys.readouterr().err
+    junk = tmp_path / "junk.npz"
+    junk.write_text("no")
+    assert main(["plot", str(junk), "--out", str(png)]) == 2
+    assert "not a records file" in capsys.readouterr().err

@@ -146,3 +146,41 @@ def test_batched_shapes_and_wrap():
     # the generic f + g·u path and the fast closed loop agree
     w = torch.full((3, 1), 0.2, dtype=torch.float64)
     assert torch.allclose(p.dynamics(x, p.controller(x, w)), p.closed_loop(x, w))
+
+
+def test_damped_pendulum_keeps_the_guarantee():
+    """With friction c > 0 the compensated MEA still raises M below G2, for every w in range."""
+    from safe_rl.evaluation import rollout_constant
+
+    p = Pendulum(damping=0.05, mass=1.3, length=0.8)
+    gen = torch.Generator().manual_seed(2)
+    x = torch.stack([torch.rand(4000, generator=gen) * 2 * math.pi - math.pi,
+                     torch.rand(4000, generator=gen) * 6 - 3], -1).double()
+    below = p.lyapunov(x) > 0  # outside G2: the energy must rise (L descend)
+    x = x[below]
+    lf, lg = p.lie_derivatives(x)
+    moving = x[:, 1].abs() > 1e-3
+    for w in (p.param_low, 0.5 * p.params.u_max, p.params.u_max, p.param_high):
+        u = p.controller(x, torch.full((x.shape[0], 1), w, dtype=torch.float64))
+        assert (u.abs() <= p.params.u_max + 1e-15).all()
+        rate = lf + (lg * u).sum(-1)
+        assert (rate <= 1e-12).all(), f"w = {w}"
+        # strict wherever MEA pumps at full level (away from the taper band just below G2)
+        full = moving & (p.lyapunov(x) > 0.01)
+        assert (rate[full] < 0).all()
+    # the fast path integrates what f + g·κ says
+    w = torch.full((x.shape[0], 1), 0.2, dtype=torch.float64)
+    assert torch.allclose(p.closed_loop(x, w), p.dynamics(x, p.controller(x, w)), atol=1e-14)
+    # and a damped swing-up reaches the goal without a violation (registered kwargs reach the system)
+    s = rollout_constant("pendulum", 0.225, damping=0.05)
+    assert s.violations == 0 and not s.truncated
+
+
+def test_defaults_are_the_papers_undamped_pendulum_and_too_much_damping_is_refused():
+    assert Pendulum().params.damping == 0.0
+    x = torch.tensor([[1.0, 0.5]], dtype=torch.float64)
+    assert torch.equal(Pendulum().f(x), torch.tensor([[0.5, math.sin(1.0)]], dtype=torch.float64))
+    with pytest.raises(ValueError, match="damping"):
+        Pendulum(damping=0.2)  # 0.2·2 > u_max = 0.225
+    with pytest.raises(ValueError, match="damping"):
+        Pendulum(damping=-0.1)

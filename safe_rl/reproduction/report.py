@@ -24,8 +24,9 @@ def table_rows(configs: list[ExperimentConfig], records: dict[str, TrialRecords]
     return rows
 
 
-def write_table(rows: list[dict], baselines: list[tuple[str, float]], out_dir: Path) -> None:
-    """``table1.csv`` and ``table1.md`` (ours beside the paper's, plus constant controllers)."""
+def write_table(rows: list[dict], baselines: list[tuple[str, float]], out_dir: Path,
+                bounds: list[tuple[str, float]] = ()) -> None:
+    """``table1.csv`` and ``table1.md`` (ours beside the paper's, constant controllers, bounds)."""
     with open(out_dir / "table1.csv", "w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(["experiment", "runs", "end_time_mean", "end_time_std", "end_time_min", "end_time_max",
@@ -44,6 +45,8 @@ def write_table(rows: list[dict], baselines: list[tuple[str, float]], out_dir: P
                      f"{r['truncated_all']} |")
     for label, end in baselines:
         lines.append(f"| {label} | – | {end:.2f} | – | – | – | – | 0 | 0 | 0 |")
+    for label, end in bounds:
+        lines.append(f"| {label} | – | {end:.2f} | – | – | – | – | – | – | – |")
     (out_dir / "table1.md").write_text("\n".join(lines) + "\n")
 
 
@@ -58,6 +61,25 @@ def _envelope(ax, rec: TrialRecords, title: str) -> None:
     ax.set_xlabel("trial")
     ax.set_ylabel("end-time (s)")
     ax.grid(alpha=0.3)
+
+
+def plot_learning_curve(records: TrialRecords, out_png: str | Path, title: str,
+                        references: list[tuple[str, float]] = ()) -> None:
+    """Min/mean/max end-time per trial over the runs, with horizontal reference lines."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 3.6))
+    _envelope(ax, records, title)
+    styles = ("--", ":", "-.")
+    for i, (label, value) in enumerate(references):
+        ax.axhline(value, color="grey", lw=0.9, ls=styles[i % len(styles)], label=f"{label} ({value:.2f} s)")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out_png, dpi=110)
+    plt.close(fig)
 
 
 def write_figures(configs: list[ExperimentConfig], records: dict[str, TrialRecords], out_dir: Path,

@@ -40,9 +40,13 @@ def reproduce(suite_path: str | Path, out_dir: str | Path, *, quick: bool = Fals
     for frac in suite.baselines:
         s = rollout_constant(system, frac * unit)
         baselines.append((f"constant w = {frac:g}·u_max", s.end_time))
-    write_table(rows, baselines, out_dir)
+    from safe_rl.bounds import time_optimal_bounds
+
+    bounds = [(f"{b.label} ({b.kind})", b.end_time)
+              for b in time_optimal_bounds(make_system(system, **configs[0].system_params))]
+    write_table(rows, baselines, out_dir, bounds)
     write_figures(configs, records, out_dir, unit)
     summary = {"train_seconds": train_seconds, "total_seconds": time.perf_counter() - start,
-               "experiments": timings, "rows": rows, "baselines": baselines}
+               "experiments": timings, "rows": rows, "baselines": baselines, "bounds": bounds}
     (out_dir / "timings.json").write_text(json.dumps(summary, indent=2, default=str))
     return summary

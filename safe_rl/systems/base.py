@@ -109,7 +109,7 @@ class ControlAffineSystem(ABC):
     @property
     @abstractmethod
     def param_low(self) -> float:
-        """Smallest parameter of the controller family the agent may use (> 0)."""
+        """Smallest parameter of the controller family the agent may use."""
 
     @property
     @abstractmethod

@@ -1,13 +1,16 @@
 """The torque-limited pendulum swing-up of Perkins & Barto (paper Section 3.1–3.2).
 
-``θ̈ = (g/l)·sin θ + u/(m·l²)`` with θ = 0 upright, θ wrapped to ``[-π, π)``, start ``(π, 0)``
-(hanging down, stored as ``(-π, 0)`` after wrapping) and ``|u| ≤ u_max``. With the defaults
-(m = l = g = 1) this is the paper's ``θ̈ = sin θ + u``.
+``m·l²·θ̈ = m·g·l·sin θ − c·θ̇ + u`` with θ = 0 upright, θ wrapped to ``[-π, π)``, start
+``(π, 0)`` (hanging down, stored as ``(-π, 0)`` after wrapping) and ``|u| ≤ u_max``. With the
+defaults (m = l = g = 1, no damping c = 0) this is the paper's ``θ̈ = sin θ + u``.
 
 The CLF is ``L = M_top − M`` with the mechanical energy ``M = (g/l)(1 + cos θ) + ½θ̇²``
-(the paper's ``L = 2 − M``), so ``dM/dt = θ̇·u/(m l²)``. The base controller is the Modified
-Energy Ascent law MEA(θ, θ̇, w) of eq. 13–14, clipped to ``[-u_max, u_max]``; inside the safe
-region G2 = {M ≥ M_top} it is replaced by the dissipation law ``u = −k·sgn(θ̇)(M − M_top)``.
+(the paper's ``L = 2 − M``), so ``dM/dt = θ̇·(u − c·θ̇)/(m l²)``. The base controller is the
+Modified Energy Ascent law MEA(θ, θ̇, w) of eq. 13–14, clipped to ``[-u_max, u_max]``; inside
+the safe region G2 = {M ≥ M_top} it is replaced by the dissipation law
+``u = −k·sgn(θ̇)(M − M_top)``. With damping, ``c·θ̇`` is added before the clip (it cancels the
+friction wherever the torque budget allows), and ``2·c·√(g/l) < u_max`` is required so that the
+clipped torque still out-pumps the friction at every speed below G2.
 """
 
 from __future__ import annotations
@@ -18,6 +21,7 @@ from dataclasses import dataclass
 import torch
 
 from safe_rl.systems.base import ControlAffineSystem
+from safe_rl.systems.params import require_positive, require_positive_int, resolve_params
 
 THETA = 0
 THETA_DOT = 1
@@ -48,19 +52,23 @@ class PendulumParams:
     decision_interval: float = 0.25
     #: trial limit in decisions (1600 × 0.25 s = 400 s, see docs in Pendulum)
     max_steps: int = 1600
+    #: viscous friction c (torque −c·θ̇; paper: none)
+    damping: float = 0.0
 
     def validate(self) -> None:
         """Raise ``ValueError`` naming the first impossible value."""
-        for name in ("mass", "length", "gravity", "u_max", "eps_dot", "goal_radius", "decision_interval"):
-            value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
-                raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
+        require_positive(self, "mass", "length", "gravity", "u_max", "eps_dot", "goal_radius", "decision_interval")
         if not 0 < self.param_low_fraction <= 1:
             raise ValueError(f"param_low_fraction must lie in (0, 1], got {self.param_low_fraction!r}")
         if self.dissipation_gain < 0:
             raise ValueError(f"dissipation_gain must be >= 0, got {self.dissipation_gain!r}")
-        if int(self.max_steps) != self.max_steps or self.max_steps < 1:
-            raise ValueError(f"max_steps must be a positive integer, got {self.max_steps!r}")
+        require_positive_int(self, "max_steps")
+        if not (math.isfinite(self.damping) and self.damping >= 0):
+            raise ValueError(f"damping must be a finite number >= 0, got {self.damping!r}")
+        top_speed = 2 * math.sqrt(self.gravity / self.length)  # the largest |θ̇| below G2
+        if self.damping * top_speed >= self.u_max:
+            raise ValueError(f"damping must stay below u_max / (2·√(g/l)) = {self.u_max / top_speed:.4g} so that "
+                             f"the energy pump out-runs the friction, got {self.damping!r}")
         if 2 * self.u_max >= self.mass * self.gravity * self.length:
             raise ValueError(
                 "u_max must be below half the gravity torque m·g·l so that MEA's arcsin is defined "
@@ -91,15 +99,12 @@ class Pendulum(ControlAffineSystem):
     periods = (2 * math.pi, None)
 
     def __init__(self, params: PendulumParams | None = None, **overrides: float) -> None:
-        params = params or PendulumParams()
-        if overrides:
-            params = PendulumParams(**{**params.__dict__, **overrides})
-        params.validate()
-        self.params = params
+        self.params = params = resolve_params(params, PendulumParams, overrides)
         self.decision_interval = params.decision_interval
         self.max_steps = int(params.max_steps)
         self._a = params.gravity / params.length  # gravity coefficient of sin θ
         self._b = 1.0 / (params.mass * params.length**2)  # torque to angular acceleration
+        self._c = params.damping
         self._gravity_torque = params.mass * params.gravity * params.length
         self.energy_top = 2.0 * self._a  # M at the upright rest state
         self.param_unit = params.u_max
@@ -107,8 +112,11 @@ class Pendulum(ControlAffineSystem):
 
     # ---- dynamics -------------------------------------------------------------------------
     def f(self, x: torch.Tensor) -> torch.Tensor:
-        """Drift ``(θ̇, (g/l) sin θ)``."""
-        return torch.stack((x[..., THETA_DOT], self._a * torch.sin(x[..., THETA])), -1)
+        """Drift ``(θ̇, (g/l) sin θ − c·θ̇/(m l²))``."""
+        drift = self._a * torch.sin(x[..., THETA])
+        if self._c:
+            drift = drift - self._b * self._c * x[..., THETA_DOT]
+        return torch.stack((x[..., THETA_DOT], drift), -1)
 
     def g(self, x: torch.Tensor) -> torch.Tensor:
         """Input matrix ``(0, 1/(m l²))ᵀ``."""
@@ -209,9 +217,13 @@ class Pendulum(ControlAffineSystem):
         if self.params.taper:
             level = torch.minimum(-k * excess, pump.abs()).clamp_min(-u_max)
             direction = torch.where(theta_dot == 0, torch.sign(pump), torch.sign(theta_dot))
-            return direction * level
-        bleed = -k * torch.sign(theta_dot) * excess
-        return torch.where(excess >= 0, bleed, pump).clamp(-u_max, u_max)
+            law = direction * level
+        else:
+            bleed = -k * torch.sign(theta_dot) * excess
+            law = torch.where(excess >= 0, bleed, pump).clamp(-u_max, u_max)
+        if self._c:  # cancel the friction where the torque budget allows
+            law = (law + self._c * theta_dot).clamp(-u_max, u_max)
+        return law
 
     def closed_loop(self, x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
         """Fast path of ``f + g·κ(x, w)`` for this system."""
@@ -226,6 +238,8 @@ class Pendulum(ControlAffineSystem):
         """``(θ̇, (g/l) sin θ + u/(m l²))`` on the columns ``(θ, θ̇)``: no ``cat``, so it fuses."""
         theta, theta_dot = cols
         u = self._control(theta, theta_dot, prepared)
+        if self._c:
+            u = u - self._c * theta_dot
         return theta_dot, self._a * torch.sin(theta) + self._b * u
 
     def goal_event_columns(self, cols: tuple[torch.Tensor, ...]) -> torch.Tensor:

@@ -1,0 +1,70 @@
+"""The price-of-safety bounds: exact for the double integrator, rigorous for the pendulum."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from safe_rl.bounds import (best_constant_parameter, constant_parameter_end_times, double_integrator_time_optimal,
+                            pendulum_energy_lower_bound)
+from safe_rl.cli import main
+from safe_rl.evaluation import rollout_constant
+from safe_rl.systems import DoubleIntegrator, Pendulum, minimum_time_to_origin
+
+
+@pytest.mark.parametrize("radius", [1e-4, 1e-7])
+def test_double_integrator_bound_tends_to_the_closed_form(radius):
+    b = double_integrator_time_optimal(DoubleIntegrator(goal_radius=radius))
+    assert b["to_origin"] == minimum_time_to_origin(1.0, 0.0) == 2.0
+    assert b["to_goal"] <= b["to_origin"]
+    assert b["to_origin"] - b["to_goal"] < 10 * math.sqrt(radius)  # entry near the origin costs O(√r)
+
+
+def test_double_integrator_bound_beats_every_bang_bang_on_a_dense_grid():
+    """Brute force: simulate every switch time and sample the second arc densely (analytic arcs)."""
+    di = DoubleIntegrator()
+    best = double_integrator_time_optimal(di)["to_goal"]
+    r2 = di.params.goal_radius**2
+    t1 = np.linspace(0, 2.0, 801)[:, None]
+    tau = np.linspace(0, 3.0, 6001)[None, :]
+    p1, v1 = 1.0 - 0.5 * t1**2, -t1  # u = −1 from (1, 0)
+    p, v = p1 + v1 * tau + 0.5 * tau**2, v1 + tau  # then u = +1
+    inside = p**2 + v**2 <= r2
+    times = np.where(inside, t1 + tau, np.inf).min(1)
+    assert times.min() >= best - 1e-9  # nothing on the grid is faster than the solver's optimum
+    assert times.min() - best < 5e-3  # and the grid comes close to it
+
+
+def test_pendulum_lower_bound_is_below_everything_achieved():
+    p = Pendulum()
+    lb = pendulum_energy_lower_bound(p)
+    assert lb == pytest.approx(2.0 / 0.225, rel=1e-4)  # √(2·M_top)/u_max with M_top = 2
+    assert lb < rollout_constant("pendulum", 0.225).end_time
+
+
+def test_constant_parameters_as_lanes_match_single_rollouts():
+    values = [0.0, 0.31, 0.5]
+    batched = constant_parameter_end_times("double_integrator", values)
+    for w, t in zip(values, batched):
+        assert t == pytest.approx(rollout_constant("double_integrator", w).end_time, abs=1e-9)
+    w, t = best_constant_parameter("double_integrator", grid=8)
+    assert 0.25 < w < 0.4 and t < min(batched) + 0.01  # an 8-point scan lands within 10 ms of w = 0.31
+
+
+def test_bound_cli(capsys, tmp_path):
+    assert main(["bound", "--system", "double_integrator", "--grid", "6", "--json"]) == 0
+    rows = json.loads(capsys.readouterr().out)
+    assert [r["kind"] for r in rows] == ["exact", "exact", "achieved"]
+    assert rows[1]["end_time"] == 2.0
+    # learner rows from a records file; a foreign file is a clear error
+    np.savez(tmp_path / "records.npz", end_time=np.array([[5.0, 3.0], [5.0, 2.5]]))
+    assert main(["bound", "--system", "double_integrator", "--grid", "6", "--records",
+                 str(tmp_path / "records.npz")]) == 0
+    out = capsys.readouterr().out
+    assert "trial 2 (mean of 2 runs)" in out and "2.7500 s" in out
+    (tmp_path / "junk.npz").write_bytes(b"not a zip")
+    assert main(["bound", "--system", "double_integrator", "--grid", "6", "--records", str(tmp_path / "junk.npz")]) == 2
+    assert "not a records file" in capsys.readouterr().err
