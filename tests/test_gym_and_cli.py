@@ -73,6 +73,9 @@ def test_reproduce_quick_writes_table_and_figures(tmp_path):
     assert all(r.split(",")[-1] == "0" for r in rows[1:])  # violations
     md = (out / "table1.md").read_text()
     assert "constant w = 1·u_max" in md and "37.99" in md
+    assert "(lower bound) | – | 8.89 |" in md  # the price-of-safety row
+    cells = {line.replace("\\|", "").count("|") for line in md.splitlines()}
+    assert cells == {11}  # every row has the header's ten cells (escaped pipes do not split)
 
 
 def test_plot_cli_writes_a_learning_curve(tmp_path, capsys):

@@ -46,7 +46,8 @@ def write_table(rows: list[dict], baselines: list[tuple[str, float]], out_dir: P
     for label, end in baselines:
         lines.append(f"| {label} | – | {end:.2f} | – | – | – | – | 0 | 0 | 0 |")
     for label, end in bounds:
-        lines.append(f"| {label} | – | {end:.2f} | – | – | – | – | – | – | – |")
+        cell = label.replace("|", "\\|")  # a torque bound |u| would split the Markdown cell
+        lines.append(f"| {cell} | – | {end:.2f} | – | – | – | – | – | – | – |")
     (out_dir / "table1.md").write_text("\n".join(lines) + "\n")
 
 
