@@ -1,0 +1,137 @@
+"""Raw-torque action spaces for any one-input system: filtered by its CLF, or not at all.
+
+Both wrap a :class:`ControlAffineSystem` and turn its torque into the agent's action, so that any
+policy (DDPG, SAC, PPO, …) can drive it through the same env, transforms and audit:
+
+* :class:`CLFFilteredTorque`: at every integrator stage the applied torque is the admissible
+  torque closest to the agent's nominal one, ``u = clip(u_nom, lo(x), hi(x))`` with
+  ``[lo, hi] = {u ∈ bounds : L_f L + L_g L·u ≤ −α·L}`` in closed form
+  (:func:`~safe_rl.systems.clf_interval.admissible_interval`); where that set is empty the torque
+  that decreases ``L`` the most is applied. Evaluated inside the integrator like the MEA law, so
+  the guarantee holds along the whole interval, not only at its start.
+* :class:`RawTorque`: the nominal torque, only clipped to the bounds (the unprotected baseline).
+
+:meth:`CLFFilteredTorque.intervention` reports, at given states, whether the filter changes the
+nominal torque, by how much, and whether the CLF condition was feasible at all.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from safe_rl.systems.base import ControlAffineSystem
+from safe_rl.systems.clf_interval import admissible_interval
+
+
+class RawTorque(ControlAffineSystem):
+    """``system`` with its (single) torque as the action, clipped to the bounds and nothing more.
+
+    Example:
+        >>> import torch
+        >>> from safe_rl.systems import Pendulum
+        >>> from safe_rl.systems.torque_filter import RawTorque
+        >>> raw = RawTorque(Pendulum())
+        >>> raw.controller(torch.zeros(1, 2, dtype=torch.float64), torch.tensor([[5.0]], dtype=torch.float64)).item()
+        0.225
+    """
+
+    def __init__(self, system: ControlAffineSystem) -> None:
+        if system.control_dim != 1:
+            raise ValueError(f"torque wrappers need a system with one control input, got {system.control_dim}")
+        self.system = system
+        for name in ("state_names", "periods", "decision_interval", "max_steps", "feature_box"):
+            setattr(self, name, getattr(system, name))
+        self.control_dim = 1
+        self.param_unit = 1.0
+        self._low = float(system.control_low.reshape(-1)[0])
+        self._high = float(system.control_high.reshape(-1)[0])
+
+    # everything but the action space is the wrapped system's
+    def f(self, x):
+        return self.system.f(x)
+
+    def g(self, x):
+        return self.system.g(x)
+
+    @property
+    def control_low(self):
+        return self.system.control_low
+
+    @property
+    def control_high(self):
+        return self.system.control_high
+
+    def lyapunov(self, x):
+        return self.system.lyapunov(x)
+
+    def lyapunov_grad(self, x):
+        return self.system.lyapunov_grad(x)
+
+    def in_safe_region(self, x):
+        return self.system.in_safe_region(x)
+
+    def goal_event(self, x):
+        return self.system.goal_event(x)
+
+    def start_state(self, batch, *, dtype=torch.float64, device="cpu"):
+        return self.system.start_state(batch, dtype=dtype, device=device)
+
+    def wrap(self, x):
+        return self.system.wrap(x)
+
+    @property
+    def param_low(self) -> float:
+        return self._low
+
+    @property
+    def param_high(self) -> float:
+        return self._high
+
+    @property
+    def param_fallback(self) -> float:
+        """NaN actions become zero torque (clipped into the bounds)."""
+        return min(max(0.0, self._low), self._high)
+
+    def controller(self, x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+        return w.clamp(self._low, self._high)
+
+
+class CLFFilteredTorque(RawTorque):
+    """``system`` with its torque as the action, projected onto the CLF's admissible interval.
+
+    Args:
+        system: a control-affine system with one input and a CLF.
+        alpha: required decay rate, ``L̇ ≤ −α·L`` (``0`` only forbids any rise of ``L``).
+
+    Example:
+        >>> import torch
+        >>> from safe_rl.systems import DoubleIntegrator
+        >>> from safe_rl.systems.torque_filter import CLFFilteredTorque
+        >>> safe = CLFFilteredTorque(DoubleIntegrator(), alpha=0.25)
+        >>> x = torch.tensor([[1.0, 0.0]], dtype=torch.float64)  # L̇ = 2u here, so u ≤ −0.2165
+        >>> round(safe.controller(x, torch.tensor([[0.5]], dtype=torch.float64)).item(), 6)
+        -0.216506
+    """
+
+    def __init__(self, system: ControlAffineSystem, alpha: float = 0.0) -> None:
+        super().__init__(system)
+        if not alpha >= 0:
+            raise ValueError(f"alpha must be >= 0, got {alpha!r}")
+        self.alpha = float(alpha)
+
+    def _interval(self, x: torch.Tensor):
+        lf, lg = self.system.lie_derivatives(x)
+        lyap = self.system.lyapunov(x)
+        return admissible_interval(lf.unsqueeze(-1), lg, lyap.unsqueeze(-1), self.alpha, self._low, self._high)
+
+    def controller(self, x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+        """The admissible torque closest to ``w`` (the maximal-descent bound if none is admissible)."""
+        lo, hi, _ = self._interval(x)
+        return torch.minimum(torch.maximum(w, lo), hi)
+
+    def intervention(self, x: torch.Tensor, w: torch.Tensor) -> dict[str, torch.Tensor]:
+        """At states ``x``: ``intervened`` (bool), ``size`` (``|u − clip(w)|``), ``feasible`` (bool)."""
+        lo, hi, feasible = self._interval(x)
+        u = torch.minimum(torch.maximum(w, lo), hi)
+        size = (u - w.clamp(self._low, self._high)).abs()
+        return {"intervened": size > 0, "size": size, "feasible": feasible}
