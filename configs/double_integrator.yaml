@@ -25,7 +25,7 @@ integrator:
   # 20 RK4 substeps (5 ms), not 5: w = 0 and w = 1 are bang-bang, so the torque jumps inside a
   # step. With 5 substeps L rose by up to 5.5e-5 over an interval near the goal (34 audit
   # violations in 300 trials); with 20 none (tests/test_double_integrator.py). dopri5 is exact
-  # too but crawls through the switching surface (about 30x slower per step here).
+  # too but its step rejections at every switch cost about 3x more per step (160 vs 57 ms here).
   method: rk4
   substeps: 20
   chunk: 20
