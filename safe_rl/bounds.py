@@ -138,20 +138,19 @@ def best_constant_parameter(system: str, *, grid: int = 16, integrator: Integrat
     from safe_rl.systems.registry import make_system
 
     sys_ = make_system(system, **system_kwargs)
+
+    def fastest(values: list[float]) -> tuple[float, float]:  # truncated trials count as infinitely slow
+        times = np.array(constant_parameter_end_times(system, values, integrator=integrator, device=device,
+                                                      **system_kwargs))
+        times = np.where(np.isnan(times), np.inf, times)
+        k = int(np.argmin(times))
+        return values[k], float(times[k])
+
     values = np.linspace(sys_.param_low, sys_.param_high, grid).tolist()
-    times = np.array(constant_parameter_end_times(system, values, integrator=integrator, device=device,
-                                                  **system_kwargs))
-    times = np.where(np.isnan(times), np.inf, times)
-    k = int(np.argmin(times))
-    lo, hi = values[max(k - 1, 0)], values[min(k + 1, grid - 1)]
-    fine = np.linspace(lo, hi, grid).tolist()
-    fine_times = np.array(constant_parameter_end_times(system, fine, integrator=integrator, device=device,
-                                                       **system_kwargs))
-    fine_times = np.where(np.isnan(fine_times), np.inf, fine_times)
-    j = int(np.argmin(fine_times))
-    if fine_times[j] <= times[k]:
-        return float(fine[j]), float(fine_times[j])
-    return float(values[k]), float(times[k])
+    w, t = fastest(values)
+    k = values.index(w)
+    w_fine, t_fine = fastest(np.linspace(values[max(k - 1, 0)], values[min(k + 1, grid - 1)], grid).tolist())
+    return (float(w_fine), t_fine) if t_fine <= t else (float(w), t)
 
 
 def time_optimal_bounds(system: ControlAffineSystem) -> list[Bound]:

@@ -114,13 +114,13 @@ def _plot(args: argparse.Namespace) -> int:
 
     refs = []
     for item in args.ref:
-        label, sep, value = item.rpartition("=")
+        label, _, value = item.rpartition("=")
         try:
+            if not label:
+                raise ValueError
             refs.append((label, float(value)))
         except ValueError:
             raise ValueError(f"--ref expects LABEL=SECONDS, got {item!r}") from None
-        if not sep or not label:
-            raise ValueError(f"--ref expects LABEL=SECONDS, got {item!r}")
     path = Path(args.records)
     try:
         records = TrialRecords.load_npz(path)

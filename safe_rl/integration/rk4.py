@@ -105,11 +105,12 @@ def integrate_rk4(rhs: ColumnRhs | Callable, x0: torch.Tensor, w: torch.Tensor, 
         rhs = as_columns(rhs)
         event = event_as_columns(event) if event is not None else None
     h = duration / substeps
-    x = tuple(x0.split(1, -1))
+    # Inputs shaped like the chunks' own outputs (contiguous, no aliasing): otherwise the first
+    # chunk of every interval is a compiled graph of its own (one more cold compile)
+    x = tuple(col.contiguous() for col in x0.split(1, -1))
     t = torch.zeros(x0.shape[0], 1, dtype=x0.dtype, device=x0.device)
     hit = torch.zeros_like(t, dtype=torch.bool)
-    zeros = tuple(torch.zeros_like(t) for _ in x)
-    seg = (zeros, zeros, zeros, zeros, torch.zeros_like(t))
+    seg = (*(tuple(torch.zeros_like(t) for _ in x) for _ in range(4)), torch.zeros_like(t))
     fn = chunk_fn or (lambda *a: rk4_chunk(rhs, event, h, chunk, *a))
     for _ in range(substeps // chunk):
         x, t, hit, *seg = fn(x, w, t, hit, *seg)

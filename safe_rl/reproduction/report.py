@@ -65,19 +65,19 @@ def _envelope(ax, rec: TrialRecords, title: str) -> None:
 
 
 def plot_learning_curve(records: TrialRecords, out_png: str | Path, title: str,
-                        references: list[tuple[str, float]] = ()) -> None:
+                        references: list[tuple[str, float]] = (), figsize: tuple[float, float] = (6.4, 3.6)) -> None:
     """Min/mean/max end-time per trial over the runs, with horizontal reference lines."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6.4, 3.6))
+    fig, ax = plt.subplots(figsize=figsize)
     _envelope(ax, records, title)
     styles = ("--", ":", "-.")
     for i, (label, value) in enumerate(references):
         ax.axhline(value, color="grey", lw=0.9, ls=styles[i % len(styles)], label=f"{label} ({value:.2f} s)")
-    ax.legend(fontsize=7)
+    ax.legend(fontsize=7 if references else 8)
     fig.tight_layout()
     fig.savefig(out_png, dpi=110)
     plt.close(fig)
@@ -107,12 +107,8 @@ def write_figures(configs: list[ExperimentConfig], records: dict[str, TrialRecor
         fig.savefig(out_dir / "fig2.png", dpi=110)
         plt.close(fig)
     if cacla:
-        fig, ax = plt.subplots(figsize=(6, 3.6))
-        _envelope(ax, records[cacla[0].name], f"{cacla[0].name}: any w > 0")
-        ax.legend(fontsize=8)
-        fig.tight_layout()
-        fig.savefig(out_dir / "fig3.png", dpi=110)
-        plt.close(fig)
+        plot_learning_curve(records[cacla[0].name], out_dir / "fig3.png", f"{cacla[0].name}: any w > 0",
+                            figsize=(6, 3.6))
     ref = next((c for c in sarsa if c.name == "sarsa3"), sarsa[0] if sarsa else None)
     if cacla and ref is not None:
         fig, ax = plt.subplots(figsize=(7, 3.6))

@@ -119,19 +119,20 @@ class CLFFilteredTorque(RawTorque):
             raise ValueError(f"alpha must be >= 0, got {alpha!r}")
         self.alpha = float(alpha)
 
-    def _interval(self, x: torch.Tensor):
+    def _filter(self, x: torch.Tensor, w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The admissible torque closest to ``w``, and whether any torque was admissible."""
         lf, lg = self.system.lie_derivatives(x)
         lyap = self.system.lyapunov(x)
-        return admissible_interval(lf.unsqueeze(-1), lg, lyap.unsqueeze(-1), self.alpha, self._low, self._high)
+        lo, hi, feasible = admissible_interval(lf.unsqueeze(-1), lg, lyap.unsqueeze(-1), self.alpha,
+                                               self._low, self._high)
+        return torch.minimum(torch.maximum(w, lo), hi), feasible
 
     def controller(self, x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
         """The admissible torque closest to ``w`` (the maximal-descent bound if none is admissible)."""
-        lo, hi, _ = self._interval(x)
-        return torch.minimum(torch.maximum(w, lo), hi)
+        return self._filter(x, w)[0]
 
     def intervention(self, x: torch.Tensor, w: torch.Tensor) -> dict[str, torch.Tensor]:
         """At states ``x``: ``intervened`` (bool), ``size`` (``|u − clip(w)|``), ``feasible`` (bool)."""
-        lo, hi, feasible = self._interval(x)
-        u = torch.minimum(torch.maximum(w, lo), hi)
+        u, feasible = self._filter(x, w)
         size = (u - w.clamp(self._low, self._high)).abs()
         return {"intervened": size > 0, "size": size, "feasible": feasible}
