@@ -24,11 +24,13 @@ def make_system(name: str, **kwargs) -> ControlAffineSystem:
 
 
 def _register_builtins() -> None:
+    from safe_rl.systems.cart_pole import CartPole
     from safe_rl.systems.double_integrator import DoubleIntegrator
     from safe_rl.systems.pendulum import Pendulum
 
     register_system("pendulum", Pendulum)
     register_system("double_integrator", DoubleIntegrator)
+    register_system("cart_pole", CartPole)
 
 
 _register_builtins()

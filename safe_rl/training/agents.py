@@ -95,7 +95,8 @@ def build_agent(cfg: ExperimentConfig, system: ControlAffineSystem, generator: t
     return Agent(cfg, policy, loss, {"qvalue": q})
 
 
-def _grid_states(system: ControlAffineSystem, device, per_dim: int = 64) -> torch.Tensor:
-    """A dense grid over the feature box (for fitting a flat initial actor)."""
+def _grid_states(system: ControlAffineSystem, device, points: int = 4096) -> torch.Tensor:
+    """About ``points`` states on a regular grid over the feature box (for a flat initial actor)."""
+    per_dim = max(2, round(points ** (1 / len(system.feature_box))))  # 64 per axis in 2-D, 8 in 4-D
     axes = [torch.linspace(lo, hi, per_dim, dtype=torch.float64, device=device) for lo, hi in system.feature_box]
     return torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, len(axes))
