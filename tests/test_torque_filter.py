@@ -75,3 +75,71 @@ def test_wrappers_need_one_input_and_a_valid_alpha():
         CLFFilteredTorque(Pendulum(), alpha=-1.0)
     raw = RawTorque(Pendulum())
     assert (raw.param_low, raw.param_high, raw.param_fallback) == (-0.225, 0.225, 0.0)
+
+
+def _filtered_env_rollout(name: str, alpha: float | None, lanes: int = 16, steps: int = 40):
+    env = make_env(name, num_envs=lanes, action="torque", safety_filter=alpha)
+    high = env.base_env.system.param_high
+    gen = torch.Generator().manual_seed(4)
+    td = env.reset()
+    violations, rows = 0, []
+    for k in range(steps):
+        action = (torch.rand(lanes, 1, generator=gen, dtype=torch.float64) * 2 - 1) * 2 * high  # half out of range
+        if k == 0:
+            action[0], action[1] = float("nan"), float("-inf")
+        td["action"] = action
+        out = env.step(td)
+        nxt = out["next"]
+        violations += int(nxt["lyapunov_violation"].sum())
+        if alpha is not None:
+            rows.append((td["observation"].clone(), nxt["filter_nominal"], nxt["filter_applied"], nxt["filter_intervened"],
+                         nxt["filter_size"], nxt["filter_infeasible"]))
+        td = env.step_mdp(out)
+    return env, violations, rows
+
+
+@pytest.mark.parametrize("name, alpha", [("double_integrator", 0.25), ("pendulum", 0.0)])
+def test_filter_transform_logs_every_intervention_and_keeps_the_clf(name, alpha):
+    _, raw_violations, _ = _filtered_env_rollout(name, None)
+    env, violations, rows = _filtered_env_rollout(name, alpha)
+    assert raw_violations > 0 and violations == 0
+    flt = env.transform[-1]
+    assert isinstance(env.base_env.system, CLFFilteredTorque) and env.base_env.system.alpha == alpha
+    safe = CLFFilteredTorque(env.base_env.system.system, alpha)
+    low, high = safe.param_low, safe.param_high
+    interventions = 0
+    for x, nominal, applied, intervened, size, infeasible in rows:
+        assert ((nominal >= low) & (nominal <= high)).all()  # NaN and ±inf were mapped into the bounds first
+        assert torch.equal(applied, safe.controller(x, nominal))  # the log is what the integrator applies at t
+        assert torch.equal(size, (applied - nominal).abs()) and torch.equal(intervened, size > 0)
+        assert not infeasible.any()
+        interventions += int(intervened.sum())
+    assert interventions > 0
+    assert flt.totals["interventions"] == interventions and flt.totals["lane_steps"] == 16 * 40
+
+
+def test_filter_transform_refuses_an_env_without_raw_torque_actions():
+    from torchrl.envs import TransformedEnv
+
+    from safe_rl.envs import CLFEnv
+    from safe_rl.transforms import CLFSafetyFilter
+
+    env = TransformedEnv(CLFEnv(Pendulum(), num_envs=1), CLFSafetyFilter(0.0))
+    with pytest.raises(TypeError, match="action='torque'"):
+        env.reset()
+    with pytest.raises(ValueError, match="use action='torque'"):
+        make_env("pendulum", safety_filter=0.0)
+    with pytest.raises(ValueError, match="alpha must be >= 0"):
+        CLFSafetyFilter(-0.1)
+
+
+def test_inside_the_goal_region_the_clf_may_rise_toward_zero_only():
+    """Above the upright energy (L = −0.5 here) braking is allowed as long as L̇ ≤ −β·L."""
+    p = Pendulum()
+    x = torch.tensor([[0.0, 1.0]], dtype=torch.float64)  # M = 2.5, L = −0.5, L̇ = −θ̇·u = −u
+    brake = torch.full((1, 1), -0.225, dtype=torch.float64)
+    assert p.lyapunov(x).item() == pytest.approx(-0.5)
+    assert CLFFilteredTorque(p, 0.0, inside_rate=1.0).controller(x, brake).item() == -0.225  # −u ≤ 0.5
+    assert CLFFilteredTorque(p, 0.0, inside_rate=0.1).controller(x, brake).item() == pytest.approx(-0.05)
+    with pytest.raises(ValueError, match="inside_rate"):
+        CLFFilteredTorque(p, 0.0, inside_rate=0.0)

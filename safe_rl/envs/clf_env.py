@@ -59,10 +59,30 @@ class CLFEnv(EnvBase):
         self.dt = float(system.decision_interval)
         self.max_steps = max_steps
         self.dtype = dtype
-        self.integrator = Integrator(system.closed_loop_prepared, system.goal_event, self.dt, integrator,
-                                     prepare=system.prepare_param, rhs_columns=system.closed_loop_columns,
-                                     event_columns=system.goal_event_columns)
+        self._integrator_config = integrator
+        self.integrator = self._build_integrator(system)
         self._make_specs()
+
+    def _build_integrator(self, system: ControlAffineSystem) -> Integrator:
+        return Integrator(system.closed_loop_prepared, system.goal_event, self.dt, self._integrator_config,
+                          prepare=system.prepare_param, rhs_columns=system.closed_loop_columns,
+                          event_columns=system.goal_event_columns)
+
+    def replace_feedback(self, system: ControlAffineSystem) -> None:
+        """Integrate ``system``'s closed loop from now on (same states, action range and interval).
+
+        What a transform that acts inside the integrator uses, e.g.
+        :class:`~safe_rl.transforms.CLFSafetyFilter` swaps a raw-torque system for its
+        CLF-filtered twin. Anything else about the env (specs, lanes, limits) is unchanged.
+        """
+        old = self.system
+        same = (system.state_names == old.state_names and system.decision_interval == old.decision_interval
+                and (system.param_low, system.param_high) == (old.param_low, old.param_high))
+        if not same:
+            raise ValueError(f"{type(system).__name__} does not share the states, interval and action range of "
+                             f"{type(old).__name__}; build a new env instead")
+        self.system = system
+        self.integrator = self._build_integrator(system)
 
     # ---- specs ------------------------------------------------------------------------------
     def _make_specs(self) -> None:

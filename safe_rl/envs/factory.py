@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Literal
 
 import torch
 from torchrl.envs import Compose, TransformedEnv
@@ -11,14 +12,22 @@ from safe_rl.envs.clf_env import CLFEnv
 from safe_rl.integration.integrator import IntegratorConfig
 from safe_rl.systems.base import ControlAffineSystem
 from safe_rl.systems.registry import make_system
-from safe_rl.transforms import DiscreteParameter, LyapunovConstraint
+from safe_rl.systems.torque_filter import RawTorque
+from safe_rl.transforms import CLFSafetyFilter, DiscreteParameter, LyapunovConstraint
 
 
 def make_env(system: str | ControlAffineSystem = "pendulum", num_envs: int = 1, *,
              integrator: IntegratorConfig | dict | None = None, device: torch.device | str = "cpu",
              discrete_values: Sequence[float] | torch.Tensor | None = None, tolerance: float = 5e-5,
-             max_steps: int | None = None, **system_kwargs) -> TransformedEnv:
+             max_steps: int | None = None, action: Literal["parameter", "torque"] = "parameter",
+             safety_filter: float | None = None, **system_kwargs) -> TransformedEnv:
     """Build the CLF-constrained env: ``CLFEnv`` + ``LyapunovConstraint`` (+ ``DiscreteParameter``).
+
+    With ``action="torque"`` the agent sends the torque itself instead of the base controller's
+    parameter (any TorchRL policy: DDPG, SAC, PPO, …): unprotected, only clipped to the bounds,
+    unless ``safety_filter=alpha`` adds :class:`~safe_rl.transforms.CLFSafetyFilter`, which
+    applies the closest torque with ``L̇ ≤ −α·L`` inside the integrator. ``LyapunovConstraint``
+    audits both.
 
     Args:
         system: a registered name (``"pendulum"``) or a system instance.
@@ -28,6 +37,8 @@ def make_env(system: str | ControlAffineSystem = "pendulum", num_envs: int = 1, 
         discrete_values: if given, the action is an index into these parameters.
         tolerance: the constraint's allowed rise of ``L`` per step.
         max_steps: trial limit in decisions (default: the system's).
+        action: ``"parameter"`` (the base controller's ``w``, safe by construction) or ``"torque"``.
+        safety_filter: the CLF filter's ``α`` (torque actions only); ``None`` for no filter.
         **system_kwargs: forwarded to the system's constructor when ``system`` is a name.
 
     Example:
@@ -42,8 +53,18 @@ def make_env(system: str | ControlAffineSystem = "pendulum", num_envs: int = 1, 
         raise ValueError(f"system keyword arguments {sorted(system_kwargs)} need a system name, not an instance")
     if isinstance(integrator, dict):
         integrator = IntegratorConfig(**integrator)
+    if action not in ("parameter", "torque"):
+        raise ValueError(f"action must be 'parameter' or 'torque', got {action!r}")
+    if action == "torque":
+        if discrete_values is not None:
+            raise ValueError("discrete_values index the base controller's parameter; use action='parameter'")
+        system = RawTorque(system)
+    elif safety_filter is not None:
+        raise ValueError("safety_filter filters raw torques; use action='torque' (the base controllers are safe already)")
     base = CLFEnv(system, num_envs, integrator=integrator, device=device, max_steps=max_steps)
     transforms = [LyapunovConstraint(system, tolerance=tolerance)]
+    if safety_filter is not None:
+        transforms.append(CLFSafetyFilter(safety_filter))
     if discrete_values is not None:
         transforms.append(DiscreteParameter(discrete_values))
     return TransformedEnv(base, Compose(*transforms))

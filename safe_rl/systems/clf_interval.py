@@ -11,7 +11,7 @@ from __future__ import annotations
 import torch
 
 
-def admissible_interval(lf: torch.Tensor, lg: torch.Tensor, lyapunov: torch.Tensor, alpha: float,
+def admissible_interval(lf: torch.Tensor, lg: torch.Tensor, lyapunov: torch.Tensor, alpha: float | torch.Tensor,
                         low: float, high: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """``[lo, hi] = {u ∈ [low, high] : lf + lg·u ≤ −α·L}`` elementwise, and whether it is non-empty.
 

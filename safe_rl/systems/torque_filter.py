@@ -101,7 +101,12 @@ class CLFFilteredTorque(RawTorque):
 
     Args:
         system: a control-affine system with one input and a CLF.
-        alpha: required decay rate, ``L̇ ≤ −α·L`` (``0`` only forbids any rise of ``L``).
+        alpha: required decay rate where ``L > 0``, ``L̇ ≤ −α·L`` (``0`` only forbids any rise of ``L``).
+        inside_rate: inside the CLF's goal region (``L ≤ 0``) the condition is ``L̇ ≤ −β·L`` with
+            this ``β > 0``: ``L`` may rise there, but only toward 0 and never past it (a barrier
+            condition, the same rule the audit of :class:`~safe_rl.transforms.LyapunovConstraint`
+            applies). The pendulum needs it: its ``L`` is negative above the upright energy, and
+            ``L̇ ≤ 0`` there would forbid ever braking.
 
     Example:
         >>> import torch
@@ -113,18 +118,21 @@ class CLFFilteredTorque(RawTorque):
         -0.216506
     """
 
-    def __init__(self, system: ControlAffineSystem, alpha: float = 0.0) -> None:
+    def __init__(self, system: ControlAffineSystem, alpha: float = 0.0, inside_rate: float = 1.0) -> None:
         super().__init__(system)
         if not alpha >= 0:
             raise ValueError(f"alpha must be >= 0, got {alpha!r}")
+        if not inside_rate > 0:
+            raise ValueError(f"inside_rate must be > 0, got {inside_rate!r}")
         self.alpha = float(alpha)
+        self.inside_rate = float(inside_rate)
 
     def _filter(self, x: torch.Tensor, w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The admissible torque closest to ``w``, and whether any torque was admissible."""
         lf, lg = self.system.lie_derivatives(x)
-        lyap = self.system.lyapunov(x)
-        lo, hi, feasible = admissible_interval(lf.unsqueeze(-1), lg, lyap.unsqueeze(-1), self.alpha,
-                                               self._low, self._high)
+        lyap = self.system.lyapunov(x).unsqueeze(-1)
+        rate = torch.where(lyap > 0, self.alpha, self.inside_rate)
+        lo, hi, feasible = admissible_interval(lf.unsqueeze(-1), lg, lyap, rate, self._low, self._high)
         return torch.minimum(torch.maximum(w, lo), hi), feasible
 
     def controller(self, x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
@@ -132,7 +140,7 @@ class CLFFilteredTorque(RawTorque):
         return self._filter(x, w)[0]
 
     def intervention(self, x: torch.Tensor, w: torch.Tensor) -> dict[str, torch.Tensor]:
-        """At states ``x``: ``intervened`` (bool), ``size`` (``|u − clip(w)|``), ``feasible`` (bool)."""
+        """At states ``x``: ``applied`` torque, ``intervened`` (bool), ``size`` (``|u − clip(w)|``), ``feasible``."""
         u, feasible = self._filter(x, w)
         size = (u - w.clamp(self._low, self._high)).abs()
-        return {"intervened": size > 0, "size": size, "feasible": feasible}
+        return {"applied": u, "intervened": size > 0, "size": size, "feasible": feasible}
