@@ -4,8 +4,9 @@ Three numbers per system, from the start state to the goal:
 
 * **time-optimal** under the torque bound alone (no CLF): exact for the double integrator
   (bang-bang with one switch; the closed form to the origin, and the same structure solved
-  exactly for the goal ball), a rigorous lower bound for the pendulum (energy argument, see
-  :func:`pendulum_energy_lower_bound`);
+  exactly for the goal ball); for the pendulum a bracket: a rigorous lower bound (energy
+  argument, :func:`pendulum_energy_lower_bound`) and the time a multiple-shooting solve
+  achieves (:mod:`safe_rl.time_optimal`, an upper bound on the optimum);
 * the **best constant parameter** of the system's base-controller family (a batched scan of
   ``w`` through the constrained env, then a bounded refinement);
 * the learners' trial-``N`` end-times come from training records (``safe-rl train``).
@@ -167,14 +168,31 @@ def time_optimal_bounds(system: ControlAffineSystem) -> list[Bound]:
     return []
 
 
+def shooting_bound(system: ControlAffineSystem, w: float) -> Bound:
+    """The multiple-shooting row (:mod:`safe_rl.time_optimal`), seeded by the safe controller ``κ(·, w)``."""
+    from safe_rl.time_optimal import minimum_time_solve
+
+    r = minimum_time_solve(system, w)
+    detail = (f"multiple shooting, {r.intervals} torque intervals, seeded by w = {w:.4g}; local optimum"
+              if r.converged else f"multiple shooting did not converge ({r.message})")
+    return Bound("time-optimal, |u| ≤ u_max only (achieved by the solve)", r.end_time,
+                 "achieved" if r.converged else "failed", detail)
+
+
 def price_of_safety(system_name: str, *, grid: int = 16, integrator: IntegratorConfig | None = None,
-                    device: str = "cpu", **system_kwargs) -> list[Bound]:
-    """The table ``safe-rl bound`` prints: time-optimal rows, then the best constant parameter."""
+                    device: str = "cpu", shooting: bool | None = None, **system_kwargs) -> list[Bound]:
+    """The table ``safe-rl bound`` prints: time-optimal rows, then the best constant parameter.
+
+    ``shooting`` adds the multiple-shooting solve of the torque-bound-only problem, seeded by the
+    best constant parameter (default: for the pendulum, whose optimum has no closed form).
+    """
     from safe_rl.systems.registry import make_system
 
     sys_ = make_system(system_name, **system_kwargs)
     rows = time_optimal_bounds(sys_)
     w, t = best_constant_parameter(system_name, grid=grid, integrator=integrator, device=device, **system_kwargs)
+    if shooting if shooting is not None else isinstance(sys_, Pendulum):
+        rows.append(shooting_bound(sys_, w))
     rows.append(Bound(f"best constant parameter of the safe family (w = {w:.4g})", t,
                       "achieved", f"grid of {grid} over [{sys_.param_low:.4g}, {sys_.param_high:.4g}], refined"))
     return rows

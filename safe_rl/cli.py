@@ -83,7 +83,7 @@ def _bound(args: argparse.Namespace) -> int:
 
     from safe_rl.bounds import Bound, price_of_safety
 
-    rows = price_of_safety(args.system, grid=args.grid)
+    rows = price_of_safety(args.system, grid=args.grid, shooting=args.shooting)
     for path in args.records:
         path = Path(path)
         if not path.is_file():
@@ -174,6 +174,8 @@ def build_parser() -> argparse.ArgumentParser:
     bd.add_argument("--grid", type=int, default=16, help="constant parameters scanned (then refined)")
     bd.add_argument("--records", nargs="*", default=[], metavar="NPZ",
                     help="records.npz files of safe-rl train: add each learner's last-trial end-time")
+    bd.add_argument("--shooting", action=argparse.BooleanOptionalAction, default=None,
+                    help="solve the torque-bound-only problem by multiple shooting (default: pendulum only)")
     bd.add_argument("--json", action="store_true", help="print the rows as JSON")
     bd.set_defaults(func=_bound)
 

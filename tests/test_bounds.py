@@ -68,3 +68,28 @@ def test_bound_cli(capsys, tmp_path):
     (tmp_path / "junk.npz").write_bytes(b"not a zip")
     assert main(["bound", "--system", "double_integrator", "--grid", "6", "--records", str(tmp_path / "junk.npz")]) == 2
     assert "not a records file" in capsys.readouterr().err
+
+
+def test_multiple_shooting_finds_the_double_integrator_optimum():
+    """Seeded by a safe controller 50 % slower, the solve lands on the exact bang-bang time."""
+    from safe_rl.time_optimal import minimum_time_solve, replay_entry_time
+
+    di = DoubleIntegrator()
+    exact = double_integrator_time_optimal(di)["to_goal"]
+    r = minimum_time_solve(di, w=0.311)
+    assert r.converged and r.seed_time > 2.9
+    # piecewise-constant torques on a 0.1 s-scaled grid: at most a few ms above the true optimum
+    assert exact - 1e-6 <= r.end_time < exact + 5e-3
+    assert max(abs(u) for u in r.torques) <= di.params.u_max
+    # the replay is independent of the transcription: the same torques, integrated by scipy
+    assert replay_entry_time(di, np.array(r.torques), r.transcribed_time * (1 + 1e-6)) == pytest.approx(r.end_time)
+
+
+def test_shooting_row_for_the_pendulum_lies_between_the_bounds(capsys):
+    """Lower bound < what the torque-bound-only solve achieves < the best safe constant parameter."""
+    assert main(["bound", "--system", "pendulum", "--grid", "4", "--json"]) == 0
+    rows = json.loads(capsys.readouterr().out)
+    assert [r["kind"] for r in rows] == ["lower bound", "achieved", "achieved"]
+    lower, shot, safe = (r["end_time"] for r in rows)
+    assert "multiple shooting" in rows[1]["detail"]
+    assert lower < shot < safe

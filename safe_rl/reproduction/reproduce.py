@@ -23,6 +23,7 @@ def reproduce(suite_path: str | Path, out_dir: str | Path, *, quick: bool = Fals
         >>> summary = reproduce("configs/table1.yaml", "/tmp/quick", quick=True, progress=False)  # doctest: +SKIP
     """
     from safe_rl.evaluation import rollout_constant
+    from safe_rl.systems.pendulum import Pendulum
     from safe_rl.systems.registry import make_system
 
     suite, configs = load_suite(suite_path)
@@ -40,10 +41,13 @@ def reproduce(suite_path: str | Path, out_dir: str | Path, *, quick: bool = Fals
     for frac in suite.baselines:
         s = rollout_constant(system, frac * unit)
         baselines.append((f"constant w = {frac:g}·u_max", s.end_time))
-    from safe_rl.bounds import time_optimal_bounds
+    from safe_rl.bounds import shooting_bound, time_optimal_bounds
 
-    bounds = [(f"{b.label} ({b.kind})", b.end_time)
-              for b in time_optimal_bounds(make_system(system, **configs[0].system_params))]
+    sys_ = make_system(system, **configs[0].system_params)
+    rows_bound = time_optimal_bounds(sys_)
+    if isinstance(sys_, Pendulum):  # no closed form: the shooting solve, seeded by the fastest baseline
+        rows_bound.append(shooting_bound(sys_, max(suite.baselines) * unit))
+    bounds = [(f"{b.label} ({b.kind})", b.end_time) for b in rows_bound]
     write_table(rows, baselines, out_dir, bounds)
     write_figures(configs, records, out_dir, unit)
     summary = {"train_seconds": train_seconds, "total_seconds": time.perf_counter() - start,

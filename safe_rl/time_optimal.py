@@ -1,0 +1,161 @@
+"""Time-optimal control under the torque bound alone, by direct multiple shooting (scipy SLSQP).
+
+The question the price of safety asks: how fast could *any* controller bring the system from
+the start to the goal if only ``low ≤ u ≤ high`` had to hold (no CLF)? :func:`minimum_time_solve`
+transcribes it: ``N`` intervals of equal length ``T/N`` with a constant torque ``u_k`` each,
+the states ``x_k`` at the nodes as free variables, RK4 substeps inside an interval as the
+continuity constraints ``x_{k+1} = Φ(x_k, u_k, T/N)``, the goal as the terminal constraint
+``goal_event(x_N) ≤ 0``, and ``T`` as the objective. The first guess is the system's own safe
+controller ``κ(·, w)``: its trial through the package's env gives the nodes and torques, so the
+solve starts from a swing-up that already works and only has to make it faster.
+
+The returned time is then checked independently: the piecewise-constant torque found is
+replayed with ``solve_ivp`` (DOP853, tight tolerances) and the first entry into the goal is
+reported. So ``end_time`` is achieved by a real torque-bounded controller (an upper bound on
+the true minimum), and being a local solve it need not be the global optimum; with a lower
+bound (the pendulum's energy argument in :mod:`safe_rl.bounds`) it brackets the optimum.
+
+Example:
+    >>> from safe_rl.systems import DoubleIntegrator
+    >>> from safe_rl.time_optimal import minimum_time_solve
+    >>> r = minimum_time_solve(DoubleIntegrator(), w=0.311)
+    >>> r.converged, round(r.end_time, 2)  # exact (bang-bang, one switch): 1.9296 s
+    (True, 1.93)
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from scipy.integrate import solve_ivp
+from scipy.optimize import minimize
+
+from safe_rl.envs.factory import make_env
+from safe_rl.integration.integrator import IntegratorConfig
+from safe_rl.systems.base import ControlAffineSystem
+
+#: fixed-step RK4 for the safe trial that seeds the guess: robust where a safe law chatters
+SEED_INTEGRATOR = IntegratorConfig(method="rk4", substeps=20, chunk=20, compile=False)
+
+
+@dataclass
+class MinimumTimeResult:
+    """A piecewise-constant torque and the time it takes to reach the goal."""
+
+    end_time: float  # first entry into the goal when the torque is replayed (NaN if it never enters)
+    transcribed_time: float  # T of the transcription (the replayed entry may come slightly earlier)
+    torques: list[float]  # u_k on the N intervals of length transcribed_time / N
+    converged: bool  # SLSQP succeeded and the replay enters the goal
+    message: str
+    seed_time: float  # the safe controller's own end-time, where the guess came from
+    intervals: int
+
+
+def _unwrap(states: np.ndarray, periods: tuple[float | None, ...]) -> np.ndarray:
+    out = states.copy()
+    for i, period in enumerate(periods):
+        if period is not None:
+            out[:, i] = np.unwrap(states[:, i], period=period)
+    return out
+
+
+def safe_seed(system: ControlAffineSystem, w: float, *, integrator: IntegratorConfig | None = None):
+    """``(nodes, torques, end_time)`` of the safe trial ``κ(·, w)``, one node per decision (angles unwrapped)."""
+    env = make_env(system, num_envs=1, integrator=integrator or SEED_INTEGRATOR)
+    td = env.reset()
+    w_t = torch.full((1, 1), float(w), dtype=env.base_env.dtype)
+    nodes, torques = [td["observation"][0].numpy().copy()], []
+    while True:
+        torques.append(float(system.controller(td["observation"], w_t)[0, 0]))
+        nxt = env.step(td.set("action", w_t))["next"]
+        nodes.append(nxt["observation"][0].numpy().copy())
+        if bool(nxt["done"].any()):
+            break
+        td = nxt
+    if bool(nxt["truncated"].any()):
+        raise ValueError(f"the safe controller with w = {w} does not reach the goal within {len(torques)} decisions")
+    return _unwrap(np.array(nodes), system.periods), np.array(torques), float(nxt["time"])
+
+
+class _Transcription:
+    """Variables ``z = (T, u_0…u_{N−1}, x_1…x_N)``; continuity by RK4 substeps, batched over intervals."""
+
+    def __init__(self, system: ControlAffineSystem, x0: np.ndarray, intervals: int, substeps: int) -> None:
+        self.system, self.x0, self.n, self.substeps = system, x0, intervals, substeps
+        self.dim = system.state_dim
+
+    def split(self, z: np.ndarray):
+        n, d = self.n, self.dim
+        return z[0], z[1:1 + n], z[1 + n:].reshape(n, d)
+
+    def flow(self, x: np.ndarray, u: np.ndarray, h: float) -> np.ndarray:
+        """RK4 over one interval of length ``h`` for every interval at once."""
+        sys_ = self.system
+        xt, ut = torch.from_numpy(x), torch.from_numpy(u).unsqueeze(-1)
+        step = h / self.substeps
+        for _ in range(self.substeps):
+            k1 = sys_.dynamics(xt, ut)
+            k2 = sys_.dynamics(xt + 0.5 * step * k1, ut)
+            k3 = sys_.dynamics(xt + 0.5 * step * k2, ut)
+            k4 = sys_.dynamics(xt + step * k3, ut)
+            xt = xt + step / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        return xt.numpy()
+
+    def continuity(self, z: np.ndarray) -> np.ndarray:
+        t, u, xs = self.split(z)
+        starts = np.vstack((self.x0[None], xs[:-1]))
+        return (self.flow(starts, u, t / self.n) - xs).reshape(-1)
+
+    def terminal(self, z: np.ndarray) -> float:
+        x_end = torch.from_numpy(self.split(z)[2][-1:].copy())
+        return -float(self.system.goal_event(self.system.wrap(x_end))[0])  # ≥ 0 inside the goal
+
+
+def replay_entry_time(system: ControlAffineSystem, torques: np.ndarray, duration: float, *,
+                      rtol: float = 1e-10, atol: float = 1e-12) -> float:
+    """First entry into the goal under the piecewise-constant ``torques`` (NaN if none), by ``solve_ivp``."""
+
+    def goal(_t, x):
+        return float(system.goal_event(system.wrap(torch.from_numpy(x).unsqueeze(0)))[0])
+
+    goal.terminal = True
+    x = system.start_state(1, dtype=torch.float64)[0].numpy()
+    h = duration / len(torques)
+    for k, u in enumerate(torques):
+        u_t = torch.tensor([[float(u)]], dtype=torch.float64)
+
+        def field(_t, y, u_t=u_t):
+            return system.dynamics(torch.from_numpy(y).unsqueeze(0), u_t)[0].numpy()
+
+        sol = solve_ivp(field, (k * h, (k + 1) * h), x, method="DOP853", rtol=rtol, atol=atol, events=goal)
+        if sol.status == 1:
+            return float(sol.t_events[0][0])
+        x = sol.y[:, -1]
+    # a short coast on the last torque: the transcription may end just on the goal's boundary
+    return math.nan
+
+
+def minimum_time_solve(system: ControlAffineSystem, w: float, *, substeps: int = 4, max_iterations: int = 300,
+                       integrator: IntegratorConfig | None = None) -> MinimumTimeResult:
+    """Minimise the time to the goal under the torque bound alone, seeded by the safe controller ``κ(·, w)``."""
+    if system.control_dim != 1:
+        raise ValueError(f"minimum_time_solve handles one control input, got {system.control_dim}")
+    nodes, torques, seed_time = safe_seed(system, w, integrator=integrator)
+    n = len(torques)
+    low = float(system.control_low.reshape(-1)[0])
+    high = float(system.control_high.reshape(-1)[0])
+    tr = _Transcription(system, nodes[0], n, substeps)
+    z0 = np.concatenate(([seed_time], np.clip(torques, low, high), nodes[1:].reshape(-1)))
+    bounds = [(1e-3 * seed_time, 2 * seed_time)] + [(low, high)] * n + [(None, None)] * (n * tr.dim)
+    res = minimize(lambda z: float(z[0]), z0, jac=lambda z: np.eye(len(z))[0], method="SLSQP", bounds=bounds,
+                   constraints=[{"type": "eq", "fun": tr.continuity}, {"type": "ineq", "fun": tr.terminal}],
+                   options={"maxiter": max_iterations, "ftol": 1e-10})
+    t_opt, u_opt, _ = tr.split(res.x)
+    u_opt = np.clip(u_opt, low, high)
+    entry = replay_entry_time(system, u_opt, float(t_opt) * (1 + 1e-6))
+    return MinimumTimeResult(end_time=entry, transcribed_time=float(t_opt), torques=u_opt.tolist(),
+                             converged=bool(res.success and math.isfinite(entry)), message=str(res.message),
+                             seed_time=seed_time, intervals=n)
