@@ -134,7 +134,6 @@ def replay_entry_time(system: ControlAffineSystem, torques: np.ndarray, duration
         if sol.status == 1:
             return float(sol.t_events[0][0])
         x = sol.y[:, -1]
-    # a short coast on the last torque: the transcription may end just on the goal's boundary
     return math.nan
 
 

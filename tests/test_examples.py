@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib.util
+import sys
 from pathlib import Path
 
 import pytest
@@ -13,6 +14,7 @@ EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 def _load(name: str):
     spec = importlib.util.spec_from_file_location(f"example_{name}", EXAMPLES / f"{name}.py")
     module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses look their module up while the file executes
     spec.loader.exec_module(module)
     return module
 
@@ -59,3 +61,31 @@ def test_torchrl_example_update_moves_the_networks():
     grads = [p.grad for p in loss.parameters()]
     assert any(g is not None and g.abs().sum() > 0 for g in grads)
     assert all(torch.equal(b, p) for b, p in zip(before, loss.parameters()))  # backward alone changes nothing
+
+
+def test_ddpg_safety_filter_example_violates_without_the_filter_only(capsys, tmp_path):
+    example = _load("ddpg_safety_filter")
+    png = tmp_path / "ddpg.png"
+    assert example.main(["--envs", "4", "--frames", "96", "--max-steps", "12", "--warmup", "32",
+                         "--out", str(png)]) == 0
+    out = capsys.readouterr().out
+    import re
+
+    found = dict(re.findall(r"(without filter|with CLF filter): \d+ episodes, (\d+) violations", out))
+    assert int(found["without filter"]) > 0 and int(found["with CLF filter"]) == 0
+    assert png.stat().st_size > 10_000 and png.with_suffix(".json").is_file()
+    # the filtered run logged interventions on the same kind of exploration
+    assert int(re.search(r"with CLF filter: .*?, (\d+) interventions", out).group(1)) > 0
+
+
+def test_ddpg_example_update_trains_both_networks():
+    import torch
+
+    example = _load("ddpg_safety_filter")
+    env, policy, loss, target = example.build(True, num_envs=3, anneal_frames=100)
+    td = env.rollout(3, policy, break_when_any_done=False).reshape(-1)
+    out = loss(td)
+    out["loss_value"].backward()
+    grads = [p.grad for p in loss.value_network_params.flatten_keys().values()]
+    assert any(g is not None and g.abs().sum() > 0 for g in grads)
+    assert "filter_intervened" in td["next"].keys()

@@ -74,8 +74,14 @@ def test_reproduce_quick_writes_table_and_figures(tmp_path):
     md = (out / "table1.md").read_text()
     assert "constant w = 1·u_max" in md and "37.99" in md
     assert "(lower bound) | – | 8.89 |" in md  # the price-of-safety row
+    assert "(achieved) | – | 18." in md  # the multiple-shooting row, below the best baseline's 19.08 s
     cells = {line.replace("\\|", "").count("|") for line in md.splitlines()}
     assert cells == {11}  # every row has the header's ten cells (escaped pipes do not split)
+    # resuming the finished suite re-renders it and keeps the first session's training time
+    first = json.loads((out / "timings.json").read_text())["train_seconds"]
+    assert main(["reproduce", "--quick", "--out", str(out), "--no-progress", "--workers", "1", "--resume"]) == 0
+    again = json.loads((out / "timings.json").read_text())
+    assert again["train_seconds"] == pytest.approx(first + again["train_seconds_this_call"])
 
 
 def test_plot_cli_writes_a_learning_curve(tmp_path, capsys):

@@ -30,6 +30,7 @@ def reproduce(suite_path: str | Path, out_dir: str | Path, *, quick: bool = Fals
     if quick:
         configs = quick_configs(configs)
     out_dir = Path(out_dir)
+    earlier = _earlier_train_seconds(out_dir) if resume else 0.0
     start = time.perf_counter()
     timings = run_suite(configs, out_dir, resume=resume, workers=workers, progress=progress, device=device)
     train_seconds = time.perf_counter() - start
@@ -50,7 +51,22 @@ def reproduce(suite_path: str | Path, out_dir: str | Path, *, quick: bool = Fals
     bounds = [(f"{b.label} ({b.kind})", b.end_time) for b in rows_bound]
     write_table(rows, baselines, out_dir, bounds)
     write_figures(configs, records, out_dir, unit)
-    summary = {"train_seconds": train_seconds, "total_seconds": time.perf_counter() - start,
+    # a resumed suite reports the training time of all its sessions, not only of the last one
+    summary = {"train_seconds": earlier + train_seconds, "train_seconds_this_call": train_seconds,
+               "total_seconds": time.perf_counter() - start,
                "experiments": timings, "rows": rows, "baselines": baselines, "bounds": bounds}
     (out_dir / "timings.json").write_text(json.dumps(summary, indent=2, default=str))
     return summary
+
+
+def _earlier_train_seconds(out_dir: Path) -> float:
+    """Training seconds recorded by the earlier sessions of a resumed suite (0 if none or unreadable)."""
+    path = out_dir / "timings.json"
+    if not path.is_file():
+        return 0.0
+    try:
+        seconds = float(json.loads(path.read_text())["train_seconds"])
+    except (ValueError, KeyError, TypeError) as err:
+        log.warning("ignoring unreadable %s (%s)", path, err)
+        return 0.0
+    return seconds if seconds >= 0 else 0.0
