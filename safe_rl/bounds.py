@@ -175,7 +175,7 @@ def shooting_bound(system: ControlAffineSystem, w: float) -> Bound:
     r = minimum_time_solve(system, w)
     detail = (f"multiple shooting, {r.intervals} torque intervals, seeded by w = {w:.4g}; local optimum"
               if r.converged else f"multiple shooting did not converge ({r.message})")
-    return Bound("time-optimal, |u| ≤ u_max only (achieved by the solve)", r.end_time,
+    return Bound("time-optimal, |u| ≤ u_max only, multiple shooting", r.end_time,
                  "achieved" if r.converged else "failed", detail)
 
 

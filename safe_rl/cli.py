@@ -71,7 +71,8 @@ def _reproduce(args: argparse.Namespace) -> int:
                         progress=not args.no_progress)
     out = Path(args.out)
     print((out / "table1.md").read_text(), end="")
-    print(f"training {summary['train_seconds']:.1f} s, total {summary['total_seconds']:.1f} s; "
+    print(f"training {summary['train_seconds']:.1f} s (this call {summary['train_seconds_this_call']:.1f} s), "
+          f"total of this call {summary['total_seconds']:.1f} s; "
           f"wrote {out}/table1.csv, table1.md, fig2.png, fig3.png, fig4.png")
     return 0
 

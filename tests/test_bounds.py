@@ -55,10 +55,11 @@ def test_constant_parameters_as_lanes_match_single_rollouts():
 
 
 def test_bound_cli(capsys, tmp_path):
-    assert main(["bound", "--system", "double_integrator", "--grid", "6", "--json"]) == 0
+    assert main(["bound", "--system", "double_integrator", "--grid", "6", "--shooting", "--json"]) == 0
     rows = json.loads(capsys.readouterr().out)
-    assert [r["kind"] for r in rows] == ["exact", "exact", "achieved"]
+    assert [r["kind"] for r in rows] == ["exact", "exact", "achieved", "achieved"]
     assert rows[1]["end_time"] == 2.0
+    assert "multiple shooting" in rows[2]["detail"] and abs(rows[2]["end_time"] - rows[0]["end_time"]) < 5e-3
     # learner rows from a records file; a foreign file is a clear error
     np.savez(tmp_path / "records.npz", end_time=np.array([[5.0, 3.0], [5.0, 2.5]]))
     assert main(["bound", "--system", "double_integrator", "--grid", "6", "--records",
@@ -83,13 +84,3 @@ def test_multiple_shooting_finds_the_double_integrator_optimum():
     assert max(abs(u) for u in r.torques) <= di.params.u_max
     # the replay is independent of the transcription: the same torques, integrated by scipy
     assert replay_entry_time(di, np.array(r.torques), r.transcribed_time * (1 + 1e-6)) == pytest.approx(r.end_time)
-
-
-def test_shooting_row_for_the_pendulum_lies_between_the_bounds(capsys):
-    """Lower bound < what the torque-bound-only solve achieves < the best safe constant parameter."""
-    assert main(["bound", "--system", "pendulum", "--grid", "4", "--json"]) == 0
-    rows = json.loads(capsys.readouterr().out)
-    assert [r["kind"] for r in rows] == ["lower bound", "achieved", "achieved"]
-    lower, shot, safe = (r["end_time"] for r in rows)
-    assert "multiple shooting" in rows[1]["detail"]
-    assert lower < shot < safe

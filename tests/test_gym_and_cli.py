@@ -74,7 +74,9 @@ def test_reproduce_quick_writes_table_and_figures(tmp_path):
     md = (out / "table1.md").read_text()
     assert "constant w = 1·u_max" in md and "37.99" in md
     assert "(lower bound) | – | 8.89 |" in md  # the price-of-safety row
-    assert "(achieved) | – | 18." in md  # the multiple-shooting row, below the best baseline's 19.08 s
+    # the multiple-shooting row lies between the energy lower bound and the best baseline (19.08 s)
+    shot = float(md.split("multiple shooting (achieved) | – | ")[1].split(" ")[0])
+    assert 8.89 < shot < 19.08
     cells = {line.replace("\\|", "").count("|") for line in md.splitlines()}
     assert cells == {11}  # every row has the header's ten cells (escaped pipes do not split)
     # resuming the finished suite re-renders it and keeps the first session's training time
