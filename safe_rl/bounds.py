@@ -168,11 +168,11 @@ def time_optimal_bounds(system: ControlAffineSystem) -> list[Bound]:
     return []
 
 
-def shooting_bound(system: ControlAffineSystem, w: float) -> Bound:
+def shooting_bound(system: ControlAffineSystem, w: float, intervals: int | None = None) -> Bound:
     """The multiple-shooting row (:mod:`safe_rl.time_optimal`), seeded by the safe controller ``κ(·, w)``."""
     from safe_rl.time_optimal import minimum_time_solve
 
-    r = minimum_time_solve(system, w)
+    r = minimum_time_solve(system, w, intervals=intervals, max_iterations=500)
     detail = (f"multiple shooting, {r.intervals} torque intervals, seeded by w = {w:.4g}; local optimum"
               if r.converged else f"multiple shooting did not converge ({r.message})")
     return Bound("time-optimal, |u| ≤ u_max only, multiple shooting", r.end_time,
@@ -180,11 +180,13 @@ def shooting_bound(system: ControlAffineSystem, w: float) -> Bound:
 
 
 def price_of_safety(system_name: str, *, grid: int = 16, integrator: IntegratorConfig | None = None,
-                    device: str = "cpu", shooting: bool | None = None, **system_kwargs) -> list[Bound]:
+                    device: str = "cpu", shooting: bool | None = None, intervals: int | None = None,
+                    **system_kwargs) -> list[Bound]:
     """The table ``safe-rl bound`` prints: time-optimal rows, then the best constant parameter.
 
     ``shooting`` adds the multiple-shooting solve of the torque-bound-only problem, seeded by the
-    best constant parameter (default: for the pendulum, whose optimum has no closed form).
+    best constant parameter (default: for the pendulum, whose optimum has no closed form), on
+    ``intervals`` torque intervals (default: one per decision of the seeding trial).
     """
     from safe_rl.systems.registry import make_system
 
@@ -192,7 +194,7 @@ def price_of_safety(system_name: str, *, grid: int = 16, integrator: IntegratorC
     rows = time_optimal_bounds(sys_)
     w, t = best_constant_parameter(system_name, grid=grid, integrator=integrator, device=device, **system_kwargs)
     if shooting if shooting is not None else isinstance(sys_, Pendulum):
-        rows.append(shooting_bound(sys_, w))
+        rows.append(shooting_bound(sys_, w, intervals))
     rows.append(Bound(f"best constant parameter of the safe family (w = {w:.4g})", t,
                       "achieved", f"grid of {grid} over [{sys_.param_low:.4g}, {sys_.param_high:.4g}], refined"))
     return rows

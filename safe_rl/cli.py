@@ -84,7 +84,9 @@ def _bound(args: argparse.Namespace) -> int:
 
     from safe_rl.bounds import Bound, price_of_safety
 
-    rows = price_of_safety(args.system, grid=args.grid, shooting=args.shooting)
+    if args.intervals is not None and args.intervals < 1:
+        raise ValueError(f"--intervals must be >= 1, got {args.intervals}")
+    rows = price_of_safety(args.system, grid=args.grid, shooting=args.shooting, intervals=args.intervals)
     for path in args.records:
         path = Path(path)
         if not path.is_file():
@@ -177,6 +179,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="records.npz files of safe-rl train: add each learner's last-trial end-time")
     bd.add_argument("--shooting", action=argparse.BooleanOptionalAction, default=None,
                     help="solve the torque-bound-only problem by multiple shooting (default: pendulum only)")
+    bd.add_argument("--intervals", type=int, default=None,
+                    help="torque intervals of the shooting solve (default: one per decision of the safe trial)")
     bd.add_argument("--json", action="store_true", help="print the rows as JSON")
     bd.set_defaults(func=_bound)
 

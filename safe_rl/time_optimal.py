@@ -137,12 +137,29 @@ def replay_entry_time(system: ControlAffineSystem, torques: np.ndarray, duration
     return math.nan
 
 
+def _resample(nodes: np.ndarray, torques: np.ndarray, intervals: int) -> tuple[np.ndarray, np.ndarray]:
+    """The seed on ``intervals`` equal intervals: nodes interpolated linearly, torques averaged."""
+    old = np.linspace(0.0, 1.0, len(nodes))
+    new = np.linspace(0.0, 1.0, intervals + 1)
+    x = np.stack([np.interp(new, old, nodes[:, i]) for i in range(nodes.shape[1])], -1)
+    edges = np.searchsorted(old[1:], new[1:], side="left")
+    u = np.array([torques[min(e, len(torques) - 1)] for e in edges])
+    return x, u
+
+
 def minimum_time_solve(system: ControlAffineSystem, w: float, *, substeps: int = 4, max_iterations: int = 300,
-                       integrator: IntegratorConfig | None = None) -> MinimumTimeResult:
-    """Minimise the time to the goal under the torque bound alone, seeded by the safe controller ``κ(·, w)``."""
+                       intervals: int | None = None, integrator: IntegratorConfig | None = None) -> MinimumTimeResult:
+    """Minimise the time to the goal under the torque bound alone, seeded by the safe controller ``κ(·, w)``.
+
+    ``intervals``: how many torque intervals (default: one per decision of the safe trial).
+    """
     if system.control_dim != 1:
         raise ValueError(f"minimum_time_solve handles one control input, got {system.control_dim}")
     nodes, torques, seed_time = safe_seed(system, w, integrator=integrator)
+    if intervals is not None:
+        if intervals < 1:
+            raise ValueError(f"intervals must be >= 1, got {intervals!r}")
+        nodes, torques = _resample(nodes, torques, intervals)
     n = len(torques)
     low = float(system.control_low.reshape(-1)[0])
     high = float(system.control_high.reshape(-1)[0])

@@ -84,3 +84,6 @@ def test_multiple_shooting_finds_the_double_integrator_optimum():
     assert max(abs(u) for u in r.torques) <= di.params.u_max
     # the replay is independent of the transcription: the same torques, integrated by scipy
     assert replay_entry_time(di, np.array(r.torques), r.transcribed_time * (1 + 1e-6)) == pytest.approx(r.end_time)
+    # a coarser transcription (the seed resampled onto 12 intervals) still converges, a little slower
+    coarse = minimum_time_solve(di, w=0.311, intervals=12)
+    assert coarse.converged and coarse.intervals == 12 and exact - 1e-6 <= coarse.end_time < exact + 5e-2
