@@ -11,12 +11,14 @@ Example:
 from safe_rl.envs import CLFEnv, make_env
 from safe_rl.envs.gym_adapter import register_gym_envs
 from safe_rl.integration.integrator import IntegratorConfig
-from safe_rl.systems import SYSTEMS, ControlAffineSystem, DoubleIntegrator, Pendulum, make_system, register_system
-from safe_rl.transforms import DiscreteParameter, LyapunovConstraint
+from safe_rl.systems import (SYSTEMS, CartPole, ControlAffineSystem, DoubleIntegrator, Pendulum, make_system,
+                             register_system)
+from safe_rl.transforms import CLFSafetyFilter, DiscreteParameter, LyapunovConstraint
 
 __version__ = "0.1.0"
 
 register_gym_envs()
 
-__all__ = ["SYSTEMS", "CLFEnv", "ControlAffineSystem", "DiscreteParameter", "DoubleIntegrator", "IntegratorConfig",
-           "LyapunovConstraint", "Pendulum", "make_env", "make_system", "register_system"]
+__all__ = ["SYSTEMS", "CLFEnv", "CLFSafetyFilter", "CartPole", "ControlAffineSystem", "DiscreteParameter",
+           "DoubleIntegrator", "IntegratorConfig", "LyapunovConstraint", "Pendulum", "make_env", "make_system",
+           "register_system"]
