@@ -76,8 +76,9 @@ def test_base_controller_descends_and_respects_bounds(theta, theta_dot, w):
     assert p.lie_derivatives(x)[0].abs().item() < 1e-12
     if float(p.lyapunov(x)) > 0:
         assert l_dot <= 0.0  # L never rises outside G2
-        if abs(theta_dot) > 0 and float(p.lyapunov(x)) > 2 * U_MAX / 100:
-            assert l_dot < 0.0  # and strictly falls while the pendulum moves
+        # and strictly falls while the pendulum moves (|θ̇| > 1e-9: a subnormal θ̇ makes θ̇·u underflow to 0)
+        if abs(theta_dot) > 1e-9 and float(p.lyapunov(x)) > 2 * U_MAX / 100:
+            assert l_dot < 0.0
 
 
 @settings(max_examples=300, deadline=None)
