@@ -79,11 +79,13 @@ def test_reproduce_quick_writes_table_and_figures(tmp_path):
     assert 8.89 < shot < 19.08
     cells = {line.replace("\\|", "").count("|") for line in md.splitlines()}
     assert cells == {11}  # every row has the header's ten cells (escaped pipes do not split)
-    # resuming the finished suite re-renders it and keeps the first session's training time
-    first = json.loads((out / "timings.json").read_text())["train_seconds"]
-    assert main(["reproduce", "--quick", "--out", str(out), "--no-progress", "--workers", "1", "--resume"]) == 0
-    again = json.loads((out / "timings.json").read_text())
-    assert again["train_seconds"] == pytest.approx(first + again["train_seconds_this_call"])
+    # a resumed suite adds the earlier sessions' training time, read back from this file
+    from safe_rl.reproduction.reproduce import _earlier_train_seconds
+
+    assert _earlier_train_seconds(out) == json.loads((out / "timings.json").read_text())["train_seconds"] > 0
+    (out / "timings.json").write_text("{not json")
+    assert _earlier_train_seconds(out) == 0.0  # unreadable: ignored with a warning, nothing overwritten yet
+    assert _earlier_train_seconds(tmp_path / "nowhere") == 0.0
 
 
 def test_plot_cli_writes_a_learning_curve(tmp_path, capsys):

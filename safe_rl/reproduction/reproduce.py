@@ -66,7 +66,7 @@ def _earlier_train_seconds(out_dir: Path) -> float:
         return 0.0
     try:
         seconds = float(json.loads(path.read_text())["train_seconds"])
-    except (ValueError, KeyError, TypeError) as err:
+    except (OSError, ValueError, KeyError, TypeError) as err:
         log.warning("ignoring unreadable %s (%s)", path, err)
         return 0.0
     return seconds if seconds >= 0 else 0.0
