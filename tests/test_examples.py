@@ -79,8 +79,6 @@ def test_ddpg_safety_filter_example_violates_without_the_filter_only(capsys, tmp
 
 
 def test_ddpg_example_update_trains_both_networks():
-    import torch
-
     example = _load("ddpg_safety_filter")
     env, policy, loss, target = example.build(True, num_envs=3, anneal_frames=100)
     td = env.rollout(3, policy, break_when_any_done=False).reshape(-1)

@@ -216,9 +216,13 @@ class CartPole(ControlAffineSystem):
         b = self.k_energy * e + self.k_velocity / d
         return a, b, d, q, c
 
-    def _force(self, v: torch.Tensor, a: torch.Tensor, b: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    def _interval(self, v: torch.Tensor, a: torch.Tensor, b: torch.Tensor):
+        """``(lo, hi, feasible)``: the forces in ``[−F_max, F_max]`` with ``L̇ = ẋ·(a + b·F) ≤ 0``."""
         f_max = self.params.force_max
-        lo, hi, _ = admissible_interval(v * a, v * b, torch.zeros_like(v), 0.0, -f_max, f_max)
+        return admissible_interval(v * a, v * b, torch.zeros_like(v), 0.0, -f_max, f_max)
+
+    def _force(self, v: torch.Tensor, a: torch.Tensor, b: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+        lo, hi, _ = self._interval(v, a, b)
         nominal = -(w * v + a) / b.clamp_min(1e-12)
         return torch.minimum(torch.maximum(nominal, lo), hi)
 
@@ -226,8 +230,7 @@ class CartPole(ControlAffineSystem):
         """Whether some ``|F| ≤ F_max`` gives ``L̇ ≤ 0`` at ``x``, shape ``(...)``."""
         pos, v, th, om = x.unbind(-1)
         a, b, *_ = self._affine_terms(pos, v, th, om)
-        f_max = self.params.force_max
-        return admissible_interval(v * a, v * b, torch.zeros_like(v), 0.0, -f_max, f_max)[2]
+        return self._interval(v, a, b)[2]
 
     def controller(self, x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
         """``clip(−(w·ẋ + a)/b)`` into the admissible forces, shape ``(..., 1)``."""

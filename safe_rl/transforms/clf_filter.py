@@ -102,9 +102,8 @@ class CLFSafetyFilter(Transform):
                                 "filter_intervened": info["intervened"], "filter_size": info["size"],
                                 "filter_infeasible": infeasible})
         with torch.no_grad():
-            self._totals += torch.stack((torch.tensor(float(nominal.numel()), dtype=torch.float64),
-                                         info["intervened"].sum().double().cpu(), infeasible.sum().double().cpu(),
-                                         info["size"].sum().double().cpu())).to(self._totals.device)
+            counts = (nominal.new_tensor(nominal.numel()), info["intervened"].sum(), infeasible.sum(), info["size"].sum())
+            self._totals += torch.stack([c.to(self._totals) for c in counts])
         return next_tensordict
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
