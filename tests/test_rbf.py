@@ -100,3 +100,20 @@ def test_exploration_modules_follow_their_per_lane_levels():
     ties = pick(TensorDict(action_value=torch.zeros(4000, 2, dtype=torch.float64),
                            exploration_epsilon=torch.zeros(4000, 1, dtype=torch.float64), batch_size=[4000]))
     assert ties["action"].float().mean().item() == pytest.approx(0.5, abs=0.04)  # ties broken at random
+
+
+def test_exploration_tensor_methods_draw_what_forward_draws():
+    """``sample``/``select`` (the training loop's fast path) equal the modules' ``forward``."""
+    q = torch.randn(7, 3, dtype=torch.float64)
+    q[0, 1] = q[0, 0] = q[0].max() + 1  # a tie
+    eps = torch.linspace(0, 1, 7, dtype=torch.float64).unsqueeze(-1)
+    for tie_break in ("random", "first"):
+        a, b = (EpsilonGreedy(generator=torch.Generator().manual_seed(3), tie_break=tie_break) for _ in range(2))
+        via_td = [a(TensorDict(action_value=q, exploration_epsilon=eps, batch_size=[7]))["action"] for _ in range(5)]
+        direct = [b.select(q, eps) for _ in range(5)]
+        assert all(torch.equal(x, y) for x, y in zip(via_td, direct))
+    loc, sigma = torch.randn(7, 1, dtype=torch.float64), eps
+    a, b = (GaussianNoise(generator=torch.Generator().manual_seed(4)) for _ in range(2))
+    via_td = [a(TensorDict(param_mean=loc, exploration_sigma=sigma, batch_size=[7]))["action"] for _ in range(3)]
+    assert all(torch.equal(x, b.sample(loc, sigma)) for x in via_td)
+    assert not torch.equal(via_td[0], via_td[1])

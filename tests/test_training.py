@@ -61,6 +61,22 @@ def test_same_seed_same_result_and_resume_is_exact(algorithm, tmp_path):
         assert torch.equal(value.nan_to_num(-1), getattr(resumed.records, name).nan_to_num(-1)), name
 
 
+@pytest.mark.parametrize("algorithm", ["sarsa", "cacla"])
+def test_fast_agent_path_equals_the_policy_module_path(algorithm):
+    """φ(s') computed once and reused (the default) gives bitwise the records of the plain path."""
+    # the double integrator: short trials, so many resets (and actions after them) in few steps
+    cfg = ExperimentConfig(name=f"t-{algorithm}", algorithm=algorithm, system="double_integrator", runs=3,
+                           trials=10, seed=5, checkpoint_every=100, gamma=0.9)
+    cfg.sarsa.values = [0.2, 0.8]
+    cfg.rbf.centers = [9, 9]
+    cfg.integrator = dataclasses.replace(cfg.integrator, method="rk4", substeps=4, chunk=4, compile=False)
+    fast = train(cfg, progress=False)
+    plain = train(cfg, progress=False, fast=False)
+    for name, value in fast.records.as_dict().items():
+        assert torch.equal(value.nan_to_num(-1), getattr(plain.records, name).nan_to_num(-1)), name
+    assert not fast.records.truncated.all() and fast.records.mean_w.std() > 0
+
+
 def test_checkpoint_errors_are_clear_and_overwrite_nothing(tmp_path):
     cfg = small("sarsa")
     bad = tmp_path / "bad.pt"

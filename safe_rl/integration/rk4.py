@@ -94,9 +94,8 @@ def integrate_rk4(rhs: ColumnRhs | Callable, x0: torch.Tensor, w: torch.Tensor, 
 
     ``rhs`` and ``event`` take ``(N, n)`` tensors, or columns when ``columns=True``.
     ``chunk_fn``/``refine_fn`` may be compiled ``functools.partial``s of :func:`rk4_chunk`
-    (with ``h = duration / substeps`` and ``chunk``) and :func:`rk4_refine`; with a
-    ``refine_fn`` the refinement runs every interval (branch-free), without one only when a
-    lane entered the goal. A lane stops at its goal entry (its state is the one at the
+    (with ``h = duration / substeps`` and ``chunk``) and :func:`rk4_refine`; the refinement
+    runs only in intervals where a lane entered the goal. A lane stops at its goal entry (its state is the one at the
     located crossing).
     """
     if substeps < 1 or chunk < 1 or substeps % chunk:
@@ -115,7 +114,9 @@ def integrate_rk4(rhs: ColumnRhs | Callable, x0: torch.Tensor, w: torch.Tensor, 
     for _ in range(substeps // chunk):
         x, t, hit, *seg = fn(x, w, t, hit, *seg)
     hit_time = torch.full_like(t, duration)
-    if event is not None and (refine_fn is not None or bool(hit.any())):
+    # the refinement changes nothing for lanes that did not enter the goal (their state and
+    # ``hit_time = duration`` pass through), so it only runs when one did
+    if event is not None and bool(hit.any()):
         refine = refine_fn or (lambda *a: rk4_refine(event, h, duration, *a))
         x, hit_time = refine(x, hit, *seg)
     return IntervalResult(x=torch.cat(x, -1), hit=hit.squeeze(-1), hit_time=hit_time.squeeze(-1),

@@ -34,10 +34,13 @@ class GaussianNoise(TensorDictModuleBase):
         self.generator = generator
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        loc = tensordict.get(self.loc_key)
-        sigma = tensordict.get(self.sigma_key)
+        return tensordict.set(self.action_key, self.sample(tensordict.get(self.loc_key),
+                                                           tensordict.get(self.sigma_key)))
+
+    def sample(self, loc: torch.Tensor, sigma: torch.Tensor) -> torch.Tensor:
+        """``loc + σ·ξ`` on plain tensors (what :meth:`forward` writes; same draws)."""
         xi = torch.randn(loc.shape, generator=self.generator, dtype=loc.dtype, device=loc.device)
-        return tensordict.set(self.action_key, loc + sigma * xi)
+        return loc + sigma * xi
 
 
 class EpsilonGreedy(TensorDictModuleBase):
@@ -69,8 +72,13 @@ class EpsilonGreedy(TensorDictModuleBase):
         self.generator = generator
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        q = tensordict.get(self.value_key)  # (N, K)
-        eps = tensordict.get(self.epsilon_key).reshape(q.shape[:-1])
+        return tensordict.set(self.action_key, self.select(tensordict.get(self.value_key),
+                                                           tensordict.get(self.epsilon_key)))
+
+    def select(self, q: torch.Tensor, epsilon: torch.Tensor) -> torch.Tensor:
+        """The chosen index per lane from values ``q`` ``(N, K)`` and ``ε`` ``(N, 1)`` (same draws
+        as :meth:`forward`)."""
+        eps = epsilon.reshape(q.shape[:-1])
         u = torch.rand(q.shape, generator=self.generator, dtype=q.dtype, device=q.device)
         ties = q == q.max(-1, keepdim=True).values
         if self.tie_break == "random":
@@ -79,4 +87,4 @@ class EpsilonGreedy(TensorDictModuleBase):
             greedy = ties.to(torch.int8).argmax(-1)  # the first maximiser
         explore = torch.rand(eps.shape, generator=self.generator, dtype=q.dtype, device=q.device) < eps
         random_index = (u[..., 0] * q.shape[-1]).long().clamp_max(q.shape[-1] - 1)
-        return tensordict.set(self.action_key, torch.where(explore, random_index, greedy))
+        return torch.where(explore, random_index, greedy)

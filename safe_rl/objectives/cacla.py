@@ -98,10 +98,13 @@ class CACLALoss(TD0Loss):
                            "td_error": delta.detach()}, batch_size=[])
 
     @torch.no_grad()
-    def sgd_step(self, tensordict: TensorDictBase, lr_value: float, lr_actor: float) -> torch.Tensor:
+    def sgd_step(self, tensordict: TensorDictBase, lr_value: float, lr_actor: float, *,
+                 features: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
         """The SGD step of :meth:`forward` (``reduction="sum"``) in closed form; returns ``δ``.
 
         Requires both networks to be :class:`~safe_rl.modules.RBFNetwork` (linear in weights).
+        ``features=(φ(s), φ(s'))`` passes the critic's activations when the caller already has
+        them (bitwise the same result; the actor reuses them when it shares the critic's grid).
         """
         critic, actor = rbf_of(self.value_network), rbf_of(self.actor_network)
         if critic is None or actor is None or self.reduction != "sum":
@@ -110,9 +113,11 @@ class CACLALoss(TD0Loss):
         k = self.tensor_keys
         nxt = tensordict.get("next")
         obs = tensordict.get(k.observation)
-        phi = critic.features(obs)  # (N, U)
+        if features is None:
+            features = (critic.features(obs), critic.features(nxt.get(k.observation)))
+        phi, phi_next = features  # (N, U) each
         v = critic.readout(phi)
-        v_next = critic(nxt.get(k.observation))
+        v_next = critic.readout(phi_next)
         not_terminal = (~nxt.get(k.terminated)).to(v.dtype)
         delta = nxt.get(k.reward) + self.gamma * not_terminal * v_next - v  # (N, 1)
         mask = learn_mask(tensordict, k.learn, delta)

@@ -72,17 +72,25 @@ class SARSALoss(TD0Loss):
                            "td_error": delta.detach()}, batch_size=[])
 
     @torch.no_grad()
-    def sgd_step(self, tensordict: TensorDictBase, lr: float) -> torch.Tensor:
-        """The SGD step of :meth:`forward` (``reduction="sum"``) in closed form; returns ``δ``."""
+    def sgd_step(self, tensordict: TensorDictBase, lr: float, *,
+                 features: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
+        """The SGD step of :meth:`forward` (``reduction="sum"``) in closed form; returns ``δ``.
+
+        ``features=(φ(s), φ(s'))`` passes activations the caller already computed (a training
+        loop that chose ``a'`` from ``φ(s')`` and keeps ``φ(s')`` for the next step): the
+        result is bitwise the same as without them, at a third of the feature cost.
+        """
         net = rbf_of(self.qvalue_network)
         if net is None or self.reduction != "sum":
             raise TypeError("sgd_step needs an RBFNetwork Q and reduction='sum'; use forward() otherwise")
         k = self.tensor_keys
         nxt = tensordict.get("next")
-        phi = net.features(tensordict.get(k.observation))
+        if features is None:
+            features = (net.features(tensordict.get(k.observation)), net.features(nxt.get(k.observation)))
+        phi, phi_next = features
         a = tensordict.get(k.action).long().reshape(-1)
         q_sa = net.readout(phi).gather(-1, a.unsqueeze(-1))
-        q_next = net(nxt.get(k.observation)).gather(-1, nxt.get(k.action).long().reshape(-1, 1))
+        q_next = net.readout(phi_next).gather(-1, nxt.get(k.action).long().reshape(-1, 1))
         not_terminal = (~nxt.get(k.terminated)).to(q_sa.dtype)
         delta = nxt.get(k.reward) + self.gamma * not_terminal * q_next - q_sa
         mask = learn_mask(tensordict, k.learn, delta)

@@ -35,42 +35,130 @@ def make_rbf(system: ControlAffineSystem, cfg: ExperimentConfig, *, outputs: int
 
 @dataclass
 class Agent:
-    """Policy (network + exploration), loss module and the per-lane exploration schedule."""
+    """Policy (network + exploration), loss module and the per-lane exploration schedule.
+
+    The loop drives it with three calls per step: :meth:`start` once (the first action),
+    :meth:`learn` after every ``env.step`` (SARSA first picks ``a'`` at ``s'``, its on-policy
+    target; then one SGD step through the loss module) and :meth:`proceed` on the next root
+    (the action there, after a partial reset of the lanes that finished a trial).
+
+    With ``fast=True`` (default) the agent computes ``φ(s')`` once per step and hands it to
+    the exploration module's tensor method and to the loss's ``sgd_step(features=...)``,
+    keeping it as the next step's ``φ(s)``; with ``fast=False`` every action goes through the
+    ``TensorDictSequential`` policy and the loss recomputes its own features. Both give
+    bitwise the same actions and weights (``tests/test_training.py``); the fast one costs a
+    third of the feature work and none of the tensordict plumbing.
+    """
 
     cfg: ExperimentConfig
     policy: TensorDictSequential
     loss: CACLALoss | SARSALoss
     networks: dict[str, RBFNetwork]
+    exploration: GaussianNoise | EpsilonGreedy
+    fast: bool = True
+    _phi: torch.Tensor | None = None  # φ at the current root (fast path)
 
     @property
     def chooses_next_action_first(self) -> bool:
         """SARSA picks ``a'`` at ``s'`` before its update (on-policy target); CACLA after."""
         return self.cfg.algorithm == "sarsa"
 
-    def set_exploration(self, td: TensorDictBase, trial: torch.Tensor) -> None:
-        """Write each lane's σ (CACLA) or ε (SARSA) for its own trial index."""
+    def _level(self, trial: torch.Tensor) -> torch.Tensor:
+        """Each lane's σ (CACLA) or ε (SARSA) for its own trial index, ``(N, 1)``."""
         c, n = self.cfg, self.cfg.trials
         if c.algorithm == "cacla":
-            td.set("exploration_sigma", schedule(c.cacla.sigma_start, c.cacla.sigma_end, trial, n).unsqueeze(-1))
-        else:
-            td.set("exploration_epsilon",
-                   schedule(c.sarsa.epsilon_start, c.sarsa.epsilon_end, trial, n).unsqueeze(-1))
+            return schedule(c.cacla.sigma_start, c.cacla.sigma_end, trial, n).unsqueeze(-1)
+        return schedule(c.sarsa.epsilon_start, c.sarsa.epsilon_end, trial, n).unsqueeze(-1)
+
+    def set_exploration(self, td: TensorDictBase, trial: torch.Tensor) -> None:
+        """Write each lane's σ (CACLA) or ε (SARSA) for its own trial index."""
+        key = "exploration_sigma" if self.cfg.algorithm == "cacla" else "exploration_epsilon"
+        td.set(key, self._level(trial))
 
     def act(self, td: TensorDictBase, trial: torch.Tensor) -> TensorDictBase:
-        """Exploratory action for every lane (``td["action"]``)."""
+        """Exploratory action for every lane (``td["action"]``) through the policy module."""
         self.set_exploration(td, trial)
         with torch.no_grad():
             return self.policy(td)
 
-    def update(self, td: TensorDictBase) -> torch.Tensor:
+    # ---- what the training loop calls ------------------------------------------------------
+    def _features(self, obs: torch.Tensor) -> torch.Tensor:
+        net = self.networks["qvalue"] if self.chooses_next_action_first else self.networks["critic"]
+        return net.features(obs)
+
+    @torch.no_grad()
+    def _action_from(self, obs: torch.Tensor, phi: torch.Tensor, trial: torch.Tensor) -> torch.Tensor:
+        if self.chooses_next_action_first:
+            return self.exploration.select(self.networks["qvalue"].readout(phi), self._level(trial))
+        actor = self.networks["actor"]
+        phi_a = phi if self.loss._shared_features else actor.features(obs)
+        return self.exploration.sample(actor.readout(phi_a), self._level(trial))
+
+    def start(self, root: TensorDictBase, trial: torch.Tensor) -> TensorDictBase:
+        """The first action of every lane at a freshly reset ``root``."""
+        if not self.fast:
+            return self.act(root, trial)
+        obs = root.get("observation")
+        self._phi = self._features(obs)
+        return root.set("action", self._action_from(obs, self._phi, trial))
+
+    def learn(self, td: TensorDictBase, trial: torch.Tensor) -> torch.Tensor:
+        """After ``env.step``: SARSA's ``a'`` at ``s'`` (into ``td["next"]``), then one SGD step.
+
+        Returns ``δ``.
+        """
+        nxt = td.get("next")
+        if not self.fast:
+            if self.chooses_next_action_first:
+                self.act(nxt, trial)
+            return self.update(td)
+        obs = nxt.get("observation")
+        phi_next = self._features(obs)
+        if self.chooses_next_action_first:
+            nxt.set("action", self._action_from(obs, phi_next, trial))
+        features = (self._phi, phi_next)
+        self._phi = phi_next
+        return self.update(td, features=features)
+
+    def proceed(self, root: TensorDictBase, trial: torch.Tensor, done: torch.Tensor | None) -> TensorDictBase:
+        """The action at the next ``root``; ``done`` marks lanes just reset (``None``: none).
+
+        SARSA keeps the ``a'`` it chose at ``s'`` for lanes that go on; CACLA acts anew.
+        """
+        if done is None and self.chooses_next_action_first:
+            return root
+        if not self.fast:
+            kept = root.get("action", None)
+            fresh = self.act(root, trial).get("action")
+            if done is not None and self.chooses_next_action_first and kept is not None:
+                root.set("action", torch.where(_lanes_mask(done, fresh), fresh, kept))
+            return root
+        obs = root.get("observation")
+        if done is not None:
+            self._phi = self._features(obs)
+        fresh = self._action_from(obs, self._phi, trial)
+        if done is not None and self.chooses_next_action_first:
+            fresh = torch.where(_lanes_mask(done, fresh), fresh, root.get("action"))
+        return root.set("action", fresh)
+
+    def resume(self, root: TensorDictBase) -> None:
+        """Rebuild the cached ``φ`` after loading a checkpoint (bitwise what it was)."""
+        if self.fast:
+            self._phi = self._features(root.get("observation"))
+
+    def update(self, td: TensorDictBase, features: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
         """One online SGD step through the loss module's closed form; returns ``δ``."""
         if self.cfg.algorithm == "cacla":
-            return self.loss.sgd_step(td, self.cfg.cacla.alpha_critic, self.cfg.cacla.alpha_actor)
-        return self.loss.sgd_step(td, self.cfg.sarsa.alpha)
+            return self.loss.sgd_step(td, self.cfg.cacla.alpha_critic, self.cfg.cacla.alpha_actor, features=features)
+        return self.loss.sgd_step(td, self.cfg.sarsa.alpha, features=features)
+
+
+def _lanes_mask(done: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+    return done.reshape(done.shape + (1,) * (like.ndim - done.ndim))
 
 
 def build_agent(cfg: ExperimentConfig, system: ControlAffineSystem, generator: torch.Generator,
-                device) -> Agent:
+                device, *, fast: bool = True) -> Agent:
     """Networks with one weight set per run (lane), the exploration policy and the loss."""
     lanes = cfg.runs
     if cfg.algorithm == "cacla":
@@ -85,14 +173,16 @@ def build_agent(cfg: ExperimentConfig, system: ControlAffineSystem, generator: t
         loss = CACLALoss(actor_m, critic_m, gamma=cfg.gamma)
         if cfg.cacla.actor_target == "applied":
             loss.set_keys(action=("next", "applied_param"))
-        policy = TensorDictSequential(actor_m, GaussianNoise(generator=generator))
-        return Agent(cfg, policy, loss, {"actor": actor, "critic": critic})
+        noise = GaussianNoise(generator=generator)
+        policy = TensorDictSequential(actor_m, noise)
+        return Agent(cfg, policy, loss, {"actor": actor, "critic": critic}, noise, fast=fast)
     k = len(cfg.sarsa.values)
     q = make_rbf(system, cfg, outputs=k, lanes=lanes, init=0.0, device=device)
     q_m = TensorDictModule(q, ["observation"], ["action_value"])
     loss = SARSALoss(q_m, gamma=cfg.gamma)
-    policy = TensorDictSequential(q_m, EpsilonGreedy(generator=generator, tie_break=cfg.sarsa.tie_break))
-    return Agent(cfg, policy, loss, {"qvalue": q})
+    greedy = EpsilonGreedy(generator=generator, tie_break=cfg.sarsa.tie_break)
+    policy = TensorDictSequential(q_m, greedy)
+    return Agent(cfg, policy, loss, {"qvalue": q}, greedy, fast=fast)
 
 
 def _grid_states(system: ControlAffineSystem, device, points: int = 4096) -> torch.Tensor:

@@ -65,20 +65,21 @@ def make_training_env(cfg: ExperimentConfig, device):
 class _Run:
     """The mutable state of one training run (everything a checkpoint holds)."""
 
-    def __init__(self, cfg: ExperimentConfig, device) -> None:
+    def __init__(self, cfg: ExperimentConfig, device, fast: bool = True) -> None:
         self.cfg = cfg
         self.device = torch.device(device)
         self.env = make_training_env(cfg, self.device)
         self.system = self.env.base_env.system
         self.generator = torch.Generator(device=self.device).manual_seed(cfg.seed)
-        self.agent: Agent = build_agent(cfg, self.system, self.generator, self.device)
+        self.agent: Agent = build_agent(cfg, self.system, self.generator, self.device, fast=fast)
         n = cfg.runs
         self.trial = torch.zeros(n, dtype=torch.int64, device=self.device)
         self.acc = {k: torch.zeros(n, dtype=torch.float64, device=self.device) for k in ACCUMULATORS}
         self.records = TrialRecords.empty(n, cfg.trials, self.env.base_env.max_steps, self.device)
         self.env_steps = 0
         self.next_checkpoint = cfg.checkpoint_every
-        self.root = self.agent.act(self.env.reset(), self.trial)
+        self._any_in_last_trial = cfg.trials == 1  # some lane is in its last trial
+        self.root = self.agent.start(self.env.reset(), self.trial)
 
     # ---- one step ---------------------------------------------------------------------------
     def step(self) -> None:
@@ -87,29 +88,21 @@ class _Run:
         nxt = td.get("next")
         learning = self.trial < cfg.trials
         td.set("learn", learning.unsqueeze(-1))
-        if agent.chooses_next_action_first:
-            agent.act(nxt, self.trial)  # a' at s', before the update (SARSA's on-policy target)
-        agent.update(td)
-        self._account(nxt, learning)
-        self.env_steps += 1
+        agent.learn(td, self.trial)  # SARSA: a' at s' first (its on-policy target); then the update
         done = nxt.get("done").squeeze(-1)
+        any_done = bool(done.any())
+        self._account(nxt, learning, done, any_done)
+        self.env_steps += 1
         root = nxt.exclude("reward", "done", "terminated", "truncated")
-        if bool(done.any()):
-            kept_action = root.get("action", None)
+        if any_done:
             root = self.env.reset(root.set("_reset", done.unsqueeze(-1)))
-            fresh = agent.act(root, self.trial).get("action")
-            if agent.chooses_next_action_first and kept_action is not None:
-                mask = done.reshape(done.shape + (1,) * (fresh.ndim - 1))
-                root.set("action", torch.where(mask, fresh, kept_action))
-        elif not agent.chooses_next_action_first:
-            agent.act(root, self.trial)
-        self.root = root
+        self.root = agent.proceed(root, self.trial, done if any_done else None)
 
-    def _account(self, nxt: TensorDict, learning: torch.Tensor) -> None:
+    def _account(self, nxt: TensorDict, learning: torch.Tensor, done: torch.Tensor, any_done: bool) -> None:
         acc, rec, n = self.acc, self.records, self.cfg.runs
         applied = nxt.get("applied_param").squeeze(-1)
-        last = learning & (self.trial == self.cfg.trials - 1)
-        if bool(last.any()):
+        if self._any_in_last_trial:  # (a Python flag: no device sync on most steps)
+            last = self.trial == self.cfg.trials - 1
             col = acc["steps"].long().clamp_max(rec.last_trial_w.shape[1] - 1)
             lanes = torch.arange(n, device=self.device)
             rec.last_trial_w[lanes[last], col[last]] = applied[last]
@@ -118,7 +111,8 @@ class _Run:
         acc["corrections"] += nxt.get("action_corrected").squeeze(-1).to(torch.float64)
         acc["w_sum"] += applied
         acc["steps"] += 1
-        done = nxt.get("done").squeeze(-1)
+        if not any_done:
+            return
         ended = done & learning
         if bool(ended.any()):
             lanes = torch.arange(n, device=self.device)[ended]
@@ -132,10 +126,10 @@ class _Run:
             rec.violations[lanes, col] = acc["violations"][ended].long()
             rec.corrections[lanes, col] = acc["corrections"][ended].long()
             rec.truncated[lanes, col] = ~term
-        if bool(done.any()):
-            for v in acc.values():
-                v[done] = 0.0
-            self.trial = torch.where(ended, self.trial + 1, self.trial)
+        for v in acc.values():
+            v[done] = 0.0
+        self.trial = torch.where(ended, self.trial + 1, self.trial)
+        self._any_in_last_trial = bool((self.trial == self.cfg.trials - 1).any())
 
     # ---- checkpoints --------------------------------------------------------------------------
     def state(self) -> dict:
@@ -158,11 +152,13 @@ class _Run:
         self.records = TrialRecords.from_dict({k: v.to(self.device) for k, v in data["records"].items()})
         self.env_steps = int(data["env_steps"])
         self.next_checkpoint = int(data["next_checkpoint"])
+        self._any_in_last_trial = bool((self.trial == self.cfg.trials - 1).any())
+        self.agent.resume(self.root)
 
 
 def train(cfg: ExperimentConfig, *, device: str | torch.device = "cpu", checkpoint: str | Path | None = None,
           resume: bool = False, progress: bool | Callable[[int, int], None] = True,
-          max_env_steps: int | None = None) -> TrainResult:
+          max_env_steps: int | None = None, fast: bool = True) -> TrainResult:
     """Train ``cfg.runs`` independent runs of ``cfg`` for ``cfg.trials`` trials each.
 
     Args:
@@ -172,6 +168,10 @@ def train(cfg: ExperimentConfig, *, device: str | torch.device = "cpu", checkpoi
         resume: continue from ``checkpoint`` (it must exist and match ``cfg``).
         progress: show a tqdm bar (trials/s, ETA) on stderr, or a callback ``(done, total)``.
         max_env_steps: stop early after this many batched steps (for tests of resuming).
+        fast: the agent computes ``φ(s')`` once per step and reuses it for the action, the
+            update and the next step (see :class:`~safe_rl.training.agents.Agent`);
+            ``False`` runs every action through the policy modules and lets the loss compute
+            its own features. Both give bitwise the same records (tested).
 
     Example:
         >>> from safe_rl.training import ExperimentConfig, train
@@ -183,7 +183,7 @@ def train(cfg: ExperimentConfig, *, device: str | torch.device = "cpu", checkpoi
     """
     cfg.validate()
     start = time.perf_counter()
-    run = _Run(cfg, device)
+    run = _Run(cfg, device, fast=fast)
     if resume:
         if checkpoint is None:
             raise ValueError("resume needs a checkpoint path")
