@@ -62,12 +62,16 @@ def reference_cacla(steps: int, seed: int = 0) -> float:
     return steps / (time.perf_counter() - start)
 
 
-def ours(runs: int, trials: int, compile_: bool) -> tuple[float, float]:
-    """``(lane-steps/s, seconds)`` of the real training loop, after a warm-up (compilation)."""
-    cfg = ExperimentConfig(name="bench", algorithm="cacla", runs=runs, trials=trials, seed=0, checkpoint_every=10**6)
+def ours(runs: int, trials: int, compile_: bool, algorithm: str = "cacla", fast: bool = True) -> tuple[float, float]:
+    """``(lane-steps/s, seconds)`` of the real training loop, after a warm-up (compilation).
+
+    ``fast=False`` runs the agent's plain path (every action through the policy modules, the
+    loss computing its own features): the same records, bitwise.
+    """
+    cfg = ExperimentConfig(name="bench", algorithm=algorithm, runs=runs, trials=trials, seed=0, checkpoint_every=10**6)
     cfg.integrator = dataclasses.replace(cfg.integrator, method="rk4", substeps=40, chunk=10, compile=compile_)
-    train(dataclasses.replace(cfg, trials=2), progress=False)  # warm-up / compile
-    result = train(cfg, progress=False)
+    train(dataclasses.replace(cfg, trials=2), progress=False, fast=fast)  # warm-up / compile
+    result = train(cfg, progress=False, fast=fast)
     return result.lane_steps / result.seconds, result.seconds
 
 
@@ -82,10 +86,14 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     ref = reference_cacla(args.ref_steps)
     rate, seconds = ours(args.runs, args.trials, not args.no_compile)
+    plain_rate, plain_seconds = ours(args.runs, args.trials, not args.no_compile, fast=False)
+    integ = "compiled" if not args.no_compile else "eager"
     print(f"reference (1 lane, scipy solve_ivp per interval, numpy RBF): {ref:10.1f} lane-steps/s")
-    print(f"safe_rl   ({args.runs} lanes, rk4x40 {'compiled' if not args.no_compile else 'eager'}, "
-          f"{args.threads} thread): {rate:10.1f} lane-steps/s  ({seconds:.1f} s for {args.runs}x{args.trials} trials)")
-    print(f"ratio: {rate / ref:.1f}x")
+    print(f"safe_rl   ({args.runs} lanes, rk4x40 {integ}, {args.threads} thread): {rate:10.1f} lane-steps/s  "
+          f"({seconds:.1f} s for {args.runs}x{args.trials} trials)")
+    print(f"  same, agent's plain path (policy modules, loss features): {plain_rate:10.1f} lane-steps/s  "
+          f"({plain_seconds:.1f} s)")
+    print(f"ratio: {rate / ref:.1f}x the reference; fast path {rate / plain_rate:.2f}x the plain path")
 
 
 if __name__ == "__main__":

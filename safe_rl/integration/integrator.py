@@ -14,6 +14,12 @@ from safe_rl.integration.rk4 import as_columns, event_as_columns, integrate_rk4,
 
 Method = Literal["dopri5", "rk4"]
 
+#: inductor splits a graph into kernels of at most 64 nodes by default; a 10-substep RK4 chunk
+#: then became 6 kernels with 56 buffers allocated per call, and with this limit 2 kernels and
+#: 15 buffers: 162 instead of 233 µs a call (20 lanes), the same numbers bitwise (pointwise
+#: fusion does not reorder arithmetic)
+COMPILE_OPTIONS = {"max_fusion_size": 4096}
+
 
 @dataclass
 class IntegratorConfig:
@@ -78,7 +84,7 @@ class Integrator:
                 self._refine = torch.compile(refine, dynamic=False)
         else:
             step = functools.partial(dopri5_attempt, rhs, event, c.rtol, c.atol)
-        self._step = torch.compile(step, dynamic=False) if c.compile else step
+        self._step = torch.compile(step, dynamic=False, options=COMPILE_OPTIONS) if c.compile else step
 
     def __call__(self, x: torch.Tensor, w: torch.Tensor, h0: torch.Tensor | None = None) -> IntervalResult:
         """Integrate one interval from ``x`` (``(N, n)``) with ``w`` (``(N, p)``) held.
