@@ -152,27 +152,29 @@ def test_sarsa_closed_form_step_equals_autograd_step(lanes):
     assert torch.allclose(qf.weight, qp.weight, atol=1e-13)
 
 
+def _loss_and_nets(algorithm: str):
+    """A loss with random weights on 6 lanes, its networks, and the network whose φ it uses."""
+    if algorithm == "cacla":
+        loss, actor, critic = cacla(6, seed=5)
+        return loss, [actor, critic], critic
+    q = random_weights(rbf(num_outputs=2, num_lanes=6), 3)
+    return SARSALoss(TensorDictModule(q, ["observation"], ["action_value"]), gamma=0.5), [q], q
+
+
 @pytest.mark.parametrize("algorithm", ["cacla", "sarsa"])
 def test_sgd_step_with_given_features_is_bitwise_the_same(algorithm):
     """What the training loop's fast path hands the loss (φ(s), φ(s')) changes nothing."""
     td = transitions(6, seed=2, k=None if algorithm == "cacla" else 2)
-    if algorithm == "cacla":
-        (own, _, c_own), (given, _, c_given) = cacla(6, seed=5), cacla(6, seed=5)
-        nets = lambda loss: [rbf_net.weight for rbf_net in (loss.actor_network.module, loss.value_network.module)]  # noqa: E731
-        d_own = own.sgd_step(td, 0.3, 0.1)
-        feats = (c_given.features(td["observation"]), c_given.features(td["next", "observation"]))
-        d_given = given.sgd_step(td, 0.3, 0.1, features=feats)
-    else:
-        q_own, q_given = (random_weights(rbf(num_outputs=2, num_lanes=6), 3) for _ in range(2))
-        own = SARSALoss(TensorDictModule(q_own, ["observation"], ["action_value"]), gamma=0.5)
-        given = SARSALoss(TensorDictModule(q_given, ["observation"], ["action_value"]), gamma=0.5)
-        nets = lambda loss: [loss.qvalue_network.module.weight]  # noqa: E731
-        d_own = own.sgd_step(td, 0.3)
-        feats = (q_given.features(td["observation"]), q_given.features(td["next", "observation"]))
-        d_given = given.sgd_step(td, 0.3, features=feats)
+    rates = (0.3, 0.1) if algorithm == "cacla" else (0.3,)
+    own, own_nets, _ = _loss_and_nets(algorithm)
+    given, given_nets, feature_net = _loss_and_nets(algorithm)
+    before = [n.weight.clone() for n in own_nets]
+    d_own = own.sgd_step(td, *rates)
+    feats = (feature_net.features(td["observation"]), feature_net.features(td["next", "observation"]))
+    d_given = given.sgd_step(td, *rates, features=feats)
     assert torch.equal(d_own, d_given)
-    assert all(torch.equal(a, b) for a, b in zip(nets(own), nets(given)))
-    assert any(w.abs().sum() > 0 for w in nets(own))
+    assert all(torch.equal(a.weight, b.weight) for a, b in zip(own_nets, given_nets))
+    assert any(not torch.equal(w, n.weight) for w, n in zip(before, own_nets))  # a real update happened
 
 
 def test_a_batch_of_lanes_equals_single_lane_runs():
