@@ -68,8 +68,13 @@ class CACLALoss(TD0Loss):
         self.actor_network = actor_network
         self.value_network = value_network
         critic, actor = rbf_of(value_network), rbf_of(actor_network)
-        # actor and critic on the same grid share φ(s) in sgd_step (decided once, not per step)
+        # decided once, not per step
         self._shared_features = critic is not None and actor is not None and _same_grid(actor, critic)
+
+    @property
+    def shares_features(self) -> bool:
+        """Whether actor and critic are RBF networks on the same grid (one ``φ(s)`` serves both)."""
+        return self._shared_features
 
     def _value(self, td: TensorDictBase) -> torch.Tensor:
         return self.value_network(td.select(*self.value_network.in_keys).clone(False)).get(self.tensor_keys.state_value)

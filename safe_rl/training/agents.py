@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 from tensordict import TensorDictBase
@@ -56,7 +56,7 @@ class Agent:
     networks: dict[str, RBFNetwork]
     exploration: GaussianNoise | EpsilonGreedy
     fast: bool = True
-    _phi: torch.Tensor | None = None  # φ at the current root (fast path)
+    _phi: torch.Tensor | None = field(default=None, init=False, repr=False)  # φ at the current root (fast path)
 
     @property
     def chooses_next_action_first(self) -> bool:
@@ -91,7 +91,7 @@ class Agent:
         if self.chooses_next_action_first:
             return self.exploration.select(self.networks["qvalue"].readout(phi), self._level(trial))
         actor = self.networks["actor"]
-        phi_a = phi if self.loss._shared_features else actor.features(obs)
+        phi_a = phi if self.loss.shares_features else actor.features(obs)
         return self.exploration.sample(actor.readout(phi_a), self._level(trial))
 
     def start(self, root: TensorDictBase, trial: torch.Tensor) -> TensorDictBase:
