@@ -21,4 +21,5 @@ integrator:
   method: rk4           # fixed cost; 40 substeps keep the dissipation law stable (see README)
   substeps: 40
   chunk: 10
-  compile: true
+  compile: true         # the fallback when the native kernel cannot be built
+  native: true          # the whole interval as one C loop (safe_rl/integration/native.py)

@@ -8,6 +8,8 @@ tensordict), lanes reset independently, and the trial's time in seconds is an ou
 
 from __future__ import annotations
 
+import logging
+
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
@@ -16,6 +18,8 @@ from torchrl.envs import EnvBase
 from safe_rl.integration import Integrator
 from safe_rl.integration.integrator import IntegratorConfig
 from safe_rl.systems.base import ControlAffineSystem
+
+log = logging.getLogger(__name__)
 
 
 class CLFEnv(EnvBase):
@@ -66,7 +70,23 @@ class CLFEnv(EnvBase):
     def _build_integrator(self, system: ControlAffineSystem) -> Integrator:
         return Integrator(system.closed_loop_prepared, system.goal_event, self.dt, self._integrator_config,
                           prepare=system.prepare_param, rhs_columns=system.closed_loop_columns,
-                          event_columns=system.goal_event_columns)
+                          event_columns=system.goal_event_columns, native=self._native_system(system))
+
+    def _native_system(self, system: ControlAffineSystem):
+        """The system's C closed loop if ``integrator.native`` asks for it and it can run here."""
+        cfg = self._integrator_config
+        if cfg is None or not cfg.native:
+            return None
+        native = system.native_system()
+        why = None
+        if native is None:
+            why = f"{type(system).__name__} has no native closed loop"
+        elif self.device.type != "cpu" or self.dtype != torch.float64:
+            why = f"the native kernel runs on the CPU in float64, not {self.device.type}/{self.dtype}"
+        if why is not None:
+            log.warning("integrator.native: %s; using the torch RK4", why)
+            return None
+        return native
 
     def replace_feedback(self, system: ControlAffineSystem) -> None:
         """Integrate ``system``'s closed loop from now on (same states, action range and interval).

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import logging
 from dataclasses import dataclass
 from typing import Callable, Literal
 
@@ -10,7 +11,10 @@ import torch
 
 from safe_rl.integration.dopri5 import dopri5_attempt, integrate_dopri5
 from safe_rl.integration.events import IntervalResult
+from safe_rl.integration.native import NativeRK4, NativeSystem, NativeUnavailable
 from safe_rl.integration.rk4 import as_columns, event_as_columns, integrate_rk4, rk4_chunk, rk4_refine
+
+log = logging.getLogger(__name__)
 
 Method = Literal["dopri5", "rk4"]
 
@@ -37,6 +41,9 @@ class IntegratorConfig:
     substeps: int = 40  # rk4 only
     chunk: int = 5  # rk4 only: unrolled steps per (compiled) call
     compile: bool = False  # torch.compile the inner step (first call compiles, ~10–40 s)
+    #: rk4 only (dopri5 ignores it): run each interval as one C loop when the system supplies its closed loop in C
+    #: (``system.native_system()``, CPU, float64); otherwise the torch path above is used
+    native: bool = False
 
     def validate(self) -> None:
         """Raise ``ValueError`` naming the first bad field."""
@@ -65,7 +72,8 @@ class Integrator:
 
     def __init__(self, rhs: Callable, event: Callable | None, duration: float,
                  config: IntegratorConfig | None = None, prepare: Callable | None = None, *,
-                 rhs_columns: Callable | None = None, event_columns: Callable | None = None) -> None:
+                 rhs_columns: Callable | None = None, event_columns: Callable | None = None,
+                 native: NativeSystem | None = None) -> None:
         self.config = config or IntegratorConfig()
         self.config.validate()
         if not duration > 0:
@@ -85,6 +93,12 @@ class Integrator:
         else:
             step = functools.partial(dopri5_attempt, rhs, event, c.rtol, c.atol)
         self._step = torch.compile(step, dynamic=False, options=COMPILE_OPTIONS) if c.compile else step
+        self.native = None  # the C kernel, when config.native and the caller passed a NativeSystem
+        if c.native and c.method == "rk4" and native is not None:
+            try:
+                self.native = NativeRK4(native, self.duration, c.substeps)
+            except NativeUnavailable as err:
+                log.warning("native RK4 unavailable, using the torch path: %s", err)
 
     def __call__(self, x: torch.Tensor, w: torch.Tensor, h0: torch.Tensor | None = None) -> IntervalResult:
         """Integrate one interval from ``x`` (``(N, n)``) with ``w`` (``(N, p)``) held.
@@ -97,6 +111,8 @@ class Integrator:
         c = self.config
         if self.prepare is not None:
             w = self.prepare(w)
+        if self.native is not None:
+            return self.native(x, w)
         if c.method == "rk4":
             return integrate_rk4(self.rhs, x, w, self.duration, event=self.event, substeps=c.substeps,
                                  chunk=c.chunk, chunk_fn=self._step, refine_fn=self._refine, columns=True)

@@ -158,6 +158,15 @@ class ControlAffineSystem(ABC):
         """``closed_loop`` taking ``prepare_param(w)``; what the integrator evaluates per stage."""
         return self.closed_loop(x, prepared)
 
+    def native_system(self):
+        """The closed loop and goal event in C for ``integrator.native`` (``None``: not provided).
+
+        Return a :class:`~safe_rl.integration.native.NativeSystem`; the RK4 interval then runs
+        as one C loop over lanes instead of compiled ``torch`` chunks (CPU only). It must be
+        the same arithmetic as :meth:`closed_loop_prepared` and :meth:`goal_event`.
+        """
+        return None
+
     def closed_loop_columns(self, cols: tuple[torch.Tensor, ...], prepared: torch.Tensor) -> tuple[torch.Tensor, ...]:
         """``closed_loop_prepared`` on a tuple of ``(N, 1)`` state columns (what RK4 evaluates).
 

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from pathlib import Path
 
 import torch
 
@@ -241,6 +242,16 @@ class Pendulum(ControlAffineSystem):
         if self._c:
             u = u - self._c * theta_dot
         return theta_dot, self._a * torch.sin(theta) + self._b * u
+
+    def native_system(self):
+        """This closed loop and goal event in C (``pendulum_native.c``) for the native RK4 kernel."""
+        from safe_rl.integration.native import NativeSystem
+
+        p = self.params
+        source = (Path(__file__).with_name("pendulum_native.c")).read_text()
+        constants = (self._a, self._b, self._c, p.u_max, p.eps_dot, p.dissipation_gain, self.energy_top,
+                     p.goal_radius**2, 1.0 if p.taper else 0.0)
+        return NativeSystem(source, constants, state_dim=2, prep_dim=3)
 
     def goal_event_columns(self, cols: tuple[torch.Tensor, ...]) -> torch.Tensor:
         """``goal_event`` on the columns ``(θ, θ̇)``."""

@@ -89,7 +89,8 @@ class ExperimentConfig:
     seed: int = 0
     paper_end_time: float | None = None  # the paper's Table 1 value, for the report
     checkpoint_every: int = 50  # trials (of the slowest lane) between checkpoints
-    integrator: IntegratorConfig = field(default_factory=lambda: IntegratorConfig(method="rk4", compile=True))
+    integrator: IntegratorConfig = field(
+        default_factory=lambda: IntegratorConfig(method="rk4", compile=True, native=True))
     rbf: RBFConfig = field(default_factory=RBFConfig)
     sarsa: SarsaConfig = field(default_factory=SarsaConfig)
     cacla: CaclaConfig = field(default_factory=CaclaConfig)

@@ -1,0 +1,148 @@
+"""RK4 intervals in plain C for systems that supply their closed loop in C (CPU only).
+
+A compiled ``torch`` RK4 chunk spends most of its time on per-call machinery (guards,
+wrappers, buffer allocation), not on arithmetic; at the 20 lanes of one experiment that is
+most of an interval's cost. A system that provides its vector field and goal event as two
+small C functions (:class:`NativeSystem`) gets the whole interval — every substep, the
+entry test and the entry refinement — as one C loop over lanes, built once with the
+system's C compiler (well under a second) into a cache folder and called through
+``ctypes``. The arithmetic is that of :mod:`safe_rl.integration.rk4` and
+:mod:`safe_rl.integration.events` (tested to agree to rounding).
+
+The cache folder is ``$SAFE_RL_NATIVE_CACHE``, else ``$XDG_CACHE_HOME/safe_rl/native``, else
+``~/.cache/safe_rl/native``; a library is named by the hash of its source and flags, written
+to a temporary name and renamed, so concurrent workers never see a half-written file.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import shutil
+import subprocess
+import tempfile
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+
+import torch
+
+from safe_rl.integration.events import IntervalResult
+
+KERNEL_SOURCE = Path(__file__).with_name("native") / "rk4_interval.c"
+CFLAGS = ("-O2", "-std=c99", "-fPIC", "-shared", "-fno-fast-math", "-ffp-contract=off")
+
+
+class NativeUnavailable(RuntimeError):
+    """No C compiler, or the build failed: the caller falls back to the ``torch`` path."""
+
+
+@dataclass(frozen=True)
+class NativeSystem:
+    """A system's closed loop in C, for :class:`NativeRK4`.
+
+    ``source`` defines ``STATE_DIM``, ``PREP_DIM``, ``rhs(c, x, q, dx)`` and ``event(c, x)``
+    (see ``native/rk4_interval.c``); ``constants`` are passed as ``c``. ``q`` is the lane's
+    ``system.prepare_param(w)`` (``PREP_DIM`` columns).
+    """
+
+    source: str
+    constants: tuple[float, ...]
+    state_dim: int
+    prep_dim: int
+
+
+def cache_dir() -> Path:
+    """Where built libraries are kept (see the module docstring)."""
+    if os.environ.get("SAFE_RL_NATIVE_CACHE"):
+        return Path(os.environ["SAFE_RL_NATIVE_CACHE"])
+    base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
+    return base / "safe_rl" / "native"
+
+
+def _compiler() -> str:
+    for name in (os.environ.get("CC"), "cc", "gcc", "clang"):
+        if name and shutil.which(name):
+            return name
+    raise NativeUnavailable("no C compiler found (set CC, or install gcc)")
+
+
+@lru_cache(maxsize=None)
+def build(source: str) -> ctypes.CDLL:
+    """Compile ``source`` (once per content; cached on disk) and load it."""
+    cc = _compiler()
+    digest = hashlib.sha256("\0".join((cc, *CFLAGS, source)).encode()).hexdigest()[:20]
+    folder = cache_dir()
+    lib = folder / f"rk4_{digest}.so"
+    if not lib.is_file():
+        folder.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryDirectory(dir=folder) as tmp:
+            src = Path(tmp) / "kernel.c"
+            src.write_text(source)
+            out = Path(tmp) / lib.name
+            proc = subprocess.run([cc, *CFLAGS, "-o", str(out), str(src), "-lm"], capture_output=True,
+                                  text=True, check=False)
+            if proc.returncode != 0:
+                raise NativeUnavailable(f"{cc} failed to build the native RK4 kernel:\n{proc.stderr.strip()}")
+            os.replace(out, lib)  # atomic: another process sees the old state or the whole file
+    try:
+        dll = ctypes.CDLL(str(lib))
+    except OSError as err:  # e.g. a truncated file left by a crash elsewhere
+        lib.unlink(missing_ok=True)
+        raise NativeUnavailable(f"could not load {lib}: {err}") from err
+    fn = dll.safe_rl_rk4_interval
+    fn.restype = None
+    fn.argtypes = [ctypes.c_int64, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_double,
+                   ctypes.c_int64, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p]
+    return dll
+
+
+class NativeRK4:
+    """One decision interval of ``system`` in C: ``(x, prepared) -> IntervalResult``.
+
+    Args:
+        system: the closed loop in C.
+        duration: the interval, seconds.
+        substeps: RK4 steps per interval.
+
+    Raises:
+        NativeUnavailable: if the kernel cannot be built here.
+
+    Example:
+        >>> import torch
+        >>> from safe_rl.systems import Pendulum
+        >>> from safe_rl.integration.native import NativeRK4
+        >>> p = Pendulum()
+        >>> step = NativeRK4(p.native_system(), 0.25, 40)
+        >>> w = torch.full((3, 1), 0.225, dtype=torch.float64)
+        >>> step(p.start_state(3), p.prepare_param(w)).x.shape
+        torch.Size([3, 2])
+    """
+
+    def __init__(self, system: NativeSystem, duration: float, substeps: int) -> None:
+        if substeps < 1:
+            raise ValueError(f"substeps must be >= 1, got {substeps!r}")
+        self.system = system
+        self.duration = float(duration)
+        self.substeps = int(substeps)
+        self._fn = build(system.source + "\n" + KERNEL_SOURCE.read_text()).safe_rl_rk4_interval
+        self._constants = torch.tensor(system.constants, dtype=torch.float64)
+
+    def __call__(self, x: torch.Tensor, prepared: torch.Tensor) -> IntervalResult:
+        """Integrate every lane of ``x`` (``(N, n)``, float64, CPU) with ``prepared`` held."""
+        s = self.system
+        if x.device.type != "cpu" or prepared.device.type != "cpu":
+            raise ValueError("the native RK4 kernel runs on the CPU only")
+        if x.ndim != 2 or x.shape[1] != s.state_dim or prepared.shape != (x.shape[0], s.prep_dim):
+            raise ValueError(f"expected x (N, {s.state_dim}) and prepared (N, {s.prep_dim}), got "
+                             f"{tuple(x.shape)} and {tuple(prepared.shape)}")
+        x = x.to(torch.float64).contiguous()
+        q = prepared.to(torch.float64).contiguous()
+        n = x.shape[0]
+        x_out = torch.empty_like(x)
+        hit = torch.empty(n, dtype=torch.bool)
+        hit_time = torch.empty(n, dtype=torch.float64)
+        self._fn(n, x.data_ptr(), q.data_ptr(), self._constants.data_ptr(), self.duration, self.substeps,
+                 x_out.data_ptr(), hit.data_ptr(), hit_time.data_ptr())
+        return IntervalResult(x=x_out, hit=hit, hit_time=hit_time, attempts=self.substeps)

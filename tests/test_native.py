@@ -1,0 +1,143 @@
+"""The native (C) RK4 interval against the torch RK4, scipy, and its fallbacks."""
+
+from __future__ import annotations
+
+import logging
+import math
+
+import pytest
+import torch
+
+from safe_rl import make_env, reference
+from safe_rl.integration import Integrator
+from safe_rl.integration import native as native_mod
+from safe_rl.integration.integrator import IntegratorConfig
+from safe_rl.integration.native import NativeRK4, NativeUnavailable
+from safe_rl.systems import Pendulum
+
+U_MAX = 0.225
+
+
+def _integrators(p: Pendulum, substeps: int = 40):
+    def make(native: bool) -> Integrator:
+        cfg = IntegratorConfig(method="rk4", substeps=substeps, chunk=10, native=native)
+        return Integrator(p.closed_loop_prepared, p.goal_event, 0.25, cfg, prepare=p.prepare_param,
+                          rhs_columns=p.closed_loop_columns, event_columns=p.goal_event_columns,
+                          native=p.native_system())
+    torch_rk4, c_rk4 = make(False), make(True)
+    assert torch_rk4.native is None and c_rk4.native is not None
+    return torch_rk4, c_rk4
+
+
+def _lanes(n: int, seed: int):
+    gen = torch.Generator().manual_seed(seed)
+    x = torch.stack([torch.rand(n, generator=gen, dtype=torch.float64) * 2 * math.pi - math.pi,
+                     torch.rand(n, generator=gen, dtype=torch.float64) * 6 - 3], -1)
+    x[: n // 10] = torch.randn(n // 10, 2, generator=gen, dtype=torch.float64) * 0.03  # near the goal
+    x[0] = torch.tensor([0.004, 0.0], dtype=torch.float64)  # starts inside it
+    w = (torch.rand(n, 1, generator=gen, dtype=torch.float64) * 1.95 + 0.05) * U_MAX
+    return x, w
+
+
+@pytest.mark.parametrize("params", [{}, {"taper": False}, {"damping": 0.02}], ids=["paper", "hard-switch", "damped"])
+def test_native_equals_torch_rk4_to_rounding(params):
+    """Same steps, same entry detection and refinement: states and entry times agree to 1e-13."""
+    p = Pendulum(**params)
+    torch_rk4, c_rk4 = _integrators(p)
+    x, w = _lanes(3000, seed=len(params))
+    a, b = torch_rk4(x, w), c_rk4(x, w)
+    assert 5 <= int(a.hit.sum()) < 3000 and bool(b.hit[0]) and float(b.hit_time[0]) == 0.0
+    assert torch.equal(a.hit, b.hit)
+    assert torch.allclose(a.x, b.x, atol=1e-13, rtol=0)
+    assert torch.allclose(a.hit_time, b.hit_time, atol=1e-13, rtol=0)
+    # most lanes are bitwise equal: the differences are single roundings of sin/cos
+    assert float((a.x == b.x).all(-1).double().mean()) > 0.9
+
+
+def test_native_end_times_agree_with_scipy():
+    p = Pendulum()
+    _, c_rk4 = _integrators(p)
+    fractions = (0.1, 0.5, 1.0, 2.0)
+    w = torch.tensor(fractions, dtype=torch.float64).unsqueeze(-1) * U_MAX
+    n = len(fractions)
+    x, t = p.start_state(n), 0.0
+    end = torch.full((n,), math.nan, dtype=torch.float64)
+    while torch.isnan(end).any():
+        assert t < 400, "a lane did not reach the goal"
+        r = c_rk4(x, w)
+        end = torch.where(torch.isnan(end) & r.hit, t + r.hit_time, end)
+        x = torch.where(torch.isnan(end).unsqueeze(-1), p.wrap(r.x), p.start_state(n))
+        t += 0.25
+    for f, ours in zip(fractions, end.tolist()):
+        exact = reference.constant_w_end_time(f * U_MAX, rtol=1e-9, atol=1e-11)
+        assert abs(ours - exact) < 0.01, f"w = {f}·u_max: native {ours:.5f} s, scipy {exact:.5f} s"
+
+
+def test_native_env_steps_like_the_torch_env():
+    """The whole env (transform, wrap, time, done flags) on the native path, 30 steps."""
+    cfgs = [IntegratorConfig(method="rk4", native=n) for n in (False, True)]
+    envs = [make_env("pendulum", num_envs=6, integrator=c) for c in cfgs]
+    assert envs[0].base_env.integrator.native is None and envs[1].base_env.integrator.native is not None
+    tds = [e.reset() for e in envs]
+    w = torch.linspace(0.0, 0.5, 6, dtype=torch.float64).unsqueeze(-1)
+    for _ in range(30):
+        outs = [e.step(td.set("action", w.clone()))["next"] for e, td in zip(envs, tds)]
+        for key in ("observation", "time", "lyapunov"):
+            assert torch.allclose(outs[0][key], outs[1][key], atol=1e-12, rtol=0), key
+        for key in ("done", "lyapunov_violation", "action_corrected"):
+            assert torch.equal(outs[0][key], outs[1][key]), key
+        tds = [o.exclude("reward", "done", "terminated", "truncated") for o in outs]
+
+
+def test_systems_without_native_code_fall_back_with_a_warning(caplog):
+    with caplog.at_level(logging.WARNING):
+        env = make_env("double_integrator", num_envs=2, integrator=IntegratorConfig(method="rk4", native=True))
+    assert env.base_env.integrator.native is None
+    assert "no native closed loop" in caplog.text
+    env.rollout(3)
+
+
+def test_a_failed_build_falls_back_and_names_the_compiler(monkeypatch, tmp_path, caplog):
+    monkeypatch.setenv("SAFE_RL_NATIVE_CACHE", str(tmp_path))
+    monkeypatch.setenv("CC", "false")  # a "compiler" that always fails
+    native_mod.build.cache_clear()
+    try:
+        p = Pendulum()
+        with pytest.raises(NativeUnavailable, match="false failed"):
+            NativeRK4(p.native_system(), 0.25, 40)
+        with caplog.at_level(logging.WARNING):
+            integ = Integrator(p.closed_loop_prepared, p.goal_event, 0.25,
+                               IntegratorConfig(method="rk4", native=True), prepare=p.prepare_param,
+                               native=p.native_system())
+        assert integ.native is None and "native RK4 unavailable" in caplog.text
+        assert list(tmp_path.iterdir()) == []  # nothing half-written left behind
+    finally:
+        native_mod.build.cache_clear()
+
+
+def test_library_is_cached_under_the_cache_folder(monkeypatch, tmp_path):
+    monkeypatch.setenv("SAFE_RL_NATIVE_CACHE", str(tmp_path))
+    native_mod.build.cache_clear()
+    try:
+        p = Pendulum()
+        NativeRK4(p.native_system(), 0.25, 40)
+        libs = list(tmp_path.glob("rk4_*.so"))
+        assert len(libs) == 1
+        stamp = libs[0].stat().st_mtime_ns
+        native_mod.build.cache_clear()
+        NativeRK4(p.native_system(), 0.25, 40)  # found on disk, not rebuilt
+        assert libs[0].stat().st_mtime_ns == stamp
+    finally:
+        native_mod.build.cache_clear()
+
+
+def test_bad_inputs_are_refused():
+    p = Pendulum()
+    step = NativeRK4(p.native_system(), 0.25, 40)
+    with pytest.raises(ValueError, match="expected x"):
+        step(torch.zeros(3, 3, dtype=torch.float64), torch.zeros(3, 3, dtype=torch.float64))
+    with pytest.raises(ValueError, match="substeps"):
+        NativeRK4(p.native_system(), 0.25, 0)
+    # like substeps and chunk, the flag only concerns rk4: dopri5 ignores it
+    p_dopri = Integrator(p.closed_loop, p.goal_event, 0.25, IntegratorConfig(native=True), native=p.native_system())
+    assert p_dopri.native is None
