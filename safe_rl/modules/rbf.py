@@ -102,7 +102,7 @@ class RBFNetwork(nn.Module):
             if period is not None:
                 d = torch.remainder(d + 0.5 * period, period) - 0.5 * period
             arg = d * d * getattr(self, f"inv_width_{j}")
-            g = torch.where(arg > flush, torch.zeros_like(arg), torch.exp(-arg))
+            g = torch.exp(-arg).masked_fill_(arg > flush, 0.0)
             phi = g if phi is None else (phi.unsqueeze(-1) * g.unsqueeze(-2)).flatten(-2)
         if self.normalize:
             phi = phi / phi.sum(-1, keepdim=True).clamp_min(1e-300)
@@ -118,4 +118,8 @@ class RBFNetwork(nn.Module):
             return phi @ self.weight.transpose(0, 1)
         if phi.shape[0] != self.num_lanes:
             raise ValueError(f"expected {self.num_lanes} lanes in the leading dimension, got {phi.shape[0]}")
-        return torch.einsum("lou,l...u->l...o", self.weight, phi)
+        # (L, B, U) @ (L, U, O): one batched GEMM, several times faster than the equivalent
+        # einsum at 20 lanes, and each lane's result does not depend on the other lanes
+        lanes, units = self.num_lanes, phi.shape[-1]
+        out = torch.matmul(phi.reshape(lanes, -1, units), self.weight.transpose(1, 2))
+        return out.reshape(*phi.shape[:-1], self.num_outputs)

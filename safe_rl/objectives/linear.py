@@ -64,8 +64,8 @@ def add_outer(weight: torch.Tensor, scale: torch.Tensor, phi: torch.Tensor, lane
         if output_index is None:
             weight.add_(scale.unsqueeze(-1) * phi.unsqueeze(1))  # (L, 1, U) broadcast over outputs
         else:
-            onehot = torch.nn.functional.one_hot(output_index, weight.shape[1]).to(weight.dtype)  # (L, O)
-            weight.add_((onehot * scale).unsqueeze(-1) * phi.unsqueeze(1))
+            lanes = torch.arange(weight.shape[0], device=weight.device)  # only the chosen row changes
+            weight.index_put_((lanes, output_index), scale * phi, accumulate=True)
     else:
         if output_index is None:
             weight.add_((scale * phi).sum(0).unsqueeze(0))

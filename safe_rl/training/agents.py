@@ -57,6 +57,8 @@ class Agent:
     exploration: GaussianNoise | EpsilonGreedy
     fast: bool = True
     _phi: torch.Tensor | None = field(default=None, init=False, repr=False)  # φ at the current root (fast path)
+    _level_key: torch.Tensor | None = field(default=None, init=False, repr=False)  # trial tensor of the cache
+    _level_value: torch.Tensor | None = field(default=None, init=False, repr=False)
 
     @property
     def chooses_next_action_first(self) -> bool:
@@ -64,11 +66,20 @@ class Agent:
         return self.cfg.algorithm == "sarsa"
 
     def _level(self, trial: torch.Tensor) -> torch.Tensor:
-        """Each lane's σ (CACLA) or ε (SARSA) for its own trial index, ``(N, 1)``."""
+        """Each lane's σ (CACLA) or ε (SARSA) for its own trial index, ``(N, 1)``.
+
+        The loop replaces ``trial`` by a new tensor whenever a lane finishes a trial, so the
+        levels are recomputed only then (the same numbers, without six ops on every step).
+        """
+        if trial is self._level_key:
+            return self._level_value
         c, n = self.cfg, self.cfg.trials
         if c.algorithm == "cacla":
-            return schedule(c.cacla.sigma_start, c.cacla.sigma_end, trial, n).unsqueeze(-1)
-        return schedule(c.sarsa.epsilon_start, c.sarsa.epsilon_end, trial, n).unsqueeze(-1)
+            level = schedule(c.cacla.sigma_start, c.cacla.sigma_end, trial, n).unsqueeze(-1)
+        else:
+            level = schedule(c.sarsa.epsilon_start, c.sarsa.epsilon_end, trial, n).unsqueeze(-1)
+        self._level_key, self._level_value = trial, level
+        return level
 
     def set_exploration(self, td: TensorDictBase, trial: torch.Tensor) -> None:
         """Write each lane's σ (CACLA) or ε (SARSA) for its own trial index."""

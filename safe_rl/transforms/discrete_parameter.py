@@ -44,6 +44,18 @@ class DiscreteParameter(Transform):
         super().__init__(in_keys=[], out_keys=[], in_keys_inv=[action_key], out_keys_inv=[action_key])
         self.action_key = action_key
         self.register_buffer("values", table)
+        # [nan, v_0, …, v_{K-1}, nan]: index k reads column k + 1 after a clamp to [-1, K], so
+        # every out-of-range index lands on a NaN without a separate validity pass
+        self.register_buffer("_padded", self._pad(table), persistent=False)
+
+    @staticmethod
+    def _pad(table: torch.Tensor) -> torch.Tensor:
+        nan = torch.full((*table.shape[:-1], 1), float("nan"), dtype=table.dtype, device=table.device)
+        return torch.cat((nan, table, nan), -1)
+
+    def _load_from_state_dict(self, *args, **kwargs) -> None:  # keep the padded copy in step with `values`
+        super()._load_from_state_dict(*args, **kwargs)
+        self._padded = self._pad(self.values)
 
     @property
     def num_actions(self) -> int:
@@ -54,12 +66,12 @@ class DiscreteParameter(Transform):
         index = tensordict.get(self.action_key)
         if index.dtype.is_floating_point:
             index = torch.where(torch.isfinite(index), index, -1).long()
-        index = index.reshape(*tensordict.batch_size)
-        valid = (index >= 0) & (index < self.num_actions)
-        table = self.values.to(device=index.device)
-        table = table.expand(*index.shape, self.num_actions) if table.ndim == 1 else table
-        w = table.gather(-1, index.clamp(0, self.num_actions - 1).unsqueeze(-1))
-        w = torch.where(valid.unsqueeze(-1), w, torch.full_like(w, float("nan")))
+        column = index.reshape(*tensordict.batch_size).clamp(-1, self.num_actions) + 1
+        table = self._padded.to(device=column.device)
+        if table.ndim == 1:
+            w = table[column].unsqueeze(-1)
+        else:
+            w = table.gather(-1, column.unsqueeze(-1))
         tensordict.set(self.action_key, w)
         return tensordict
 

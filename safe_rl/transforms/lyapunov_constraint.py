@@ -90,8 +90,8 @@ class LyapunovConstraint(Transform):
 
     # ---- forward: audit the step ------------------------------------------------------------
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
-        l_before = self.system.lyapunov(tensordict.get(self.observation_key)).unsqueeze(-1)
-        l_after = self.system.lyapunov(next_tensordict.get(self.observation_key)).unsqueeze(-1)
+        states = torch.stack((tensordict.get(self.observation_key), next_tensordict.get(self.observation_key)))
+        l_before, l_after = self.system.lyapunov(states).unsqueeze(-1).unbind(0)  # one pass for both
         violation = l_after > torch.clamp_min(l_before, 0.0) + self.tolerance
         corrected = tensordict.get("action_corrected", None)
         if corrected is None:  # the inverse did not run (e.g. a replay of stored steps)
