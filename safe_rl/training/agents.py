@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass, field
 
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictSequential
 
-from safe_rl.modules import EpsilonGreedy, GaussianNoise, RBFNetwork
+from safe_rl.modules import EpsilonGreedy, GaussianNoise, LaneGenerators, RBFNetwork
 from safe_rl.objectives import CACLALoss, SARSALoss
 from safe_rl.systems.base import ControlAffineSystem
 from safe_rl.training.config import ExperimentConfig
@@ -138,16 +139,23 @@ class Agent:
         """
         if done is None and self.chooses_next_action_first:
             return root
+        # SARSA draws here only because some lane was reset; in a shared env (LaneGenerators)
+        # only the blocks with a reset lane draw, as each would alone
+        gen = self.exploration.generator
+        draws = (gen.only_blocks_with(done) if isinstance(gen, LaneGenerators) and done is not None
+                 and self.chooses_next_action_first else contextlib.nullcontext())
         if not self.fast:
             kept = root.get("action", None)
-            fresh = self.act(root, trial).get("action")
+            with draws:
+                fresh = self.act(root, trial).get("action")
             if done is not None and self.chooses_next_action_first and kept is not None:
                 root.set("action", torch.where(_lanes_mask(done, fresh), fresh, kept))
             return root
         obs = root.get("observation")
         if done is not None:
             self._phi = self._features(obs)
-        fresh = self._action_from(obs, self._phi, trial)
+        with draws:
+            fresh = self._action_from(obs, self._phi, trial)
         if done is not None and self.chooses_next_action_first:
             fresh = torch.where(_lanes_mask(done, fresh), fresh, root.get("action"))
         return root.set("action", fresh)

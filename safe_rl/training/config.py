@@ -113,11 +113,17 @@ class ExperimentConfig:
     def quick(self, runs: int = 2, trials: int = 5) -> ExperimentConfig:
         """A few runs × a few trials of the same experiment (smoke tests).
 
-        It integrates eagerly with dopri5, the cheapest choice when nothing is compiled.
+        It integrates with the native RK4 and compiles nothing (the eager dopri5 where the
+        system has no native closed loop: the cheapest choice when nothing is compiled).
         """
+        from safe_rl.systems.registry import make_system
+
+        has_native = make_system(self.system, **self.system_params).native_system() is not None
+        integrator = (IntegratorConfig(method="rk4", substeps=self.integrator.substeps, chunk=self.integrator.chunk,
+                                       compile=False, native=True) if has_native
+                      else IntegratorConfig(method="dopri5", compile=False))
         return dataclasses.replace(self, runs=min(self.runs, runs), trials=trials,
-                                   checkpoint_every=min(self.checkpoint_every, 2),
-                                   integrator=IntegratorConfig(method="dopri5", compile=False))
+                                   checkpoint_every=min(self.checkpoint_every, 2), integrator=integrator)
 
 
 @dataclass

@@ -17,7 +17,7 @@ import logging
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Sequence
 
 import torch
 from tensordict import TensorDict
@@ -25,7 +25,9 @@ from tensordict import TensorDict
 from safe_rl.envs.factory import make_env
 from safe_rl.training.agents import Agent, build_agent
 from safe_rl.training.checkpoint import load_checkpoint, save_checkpoint
+from safe_rl.modules.exploration import LaneGenerators
 from safe_rl.training.config import ExperimentConfig
+from safe_rl.training.lane_groups import lane_slices, merged_config
 from safe_rl.training.records import TrialRecords
 
 log = logging.getLogger(__name__)
@@ -44,33 +46,46 @@ class TrainResult:
     seconds: float
 
 
-def fingerprint(cfg: ExperimentConfig) -> str:
-    """A hash of every config value: a checkpoint only resumes the experiment that wrote it."""
-    blob = json.dumps(dataclasses.asdict(cfg), sort_keys=True, default=str)
+def fingerprint(cfg: ExperimentConfig | Sequence[ExperimentConfig]) -> str:
+    """A hash of every config value: a checkpoint only resumes the experiment(s) that wrote it."""
+    data = dataclasses.asdict(cfg) if isinstance(cfg, ExperimentConfig) else [dataclasses.asdict(c) for c in cfg]
+    blob = json.dumps(data, sort_keys=True, default=str)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
-def make_training_env(cfg: ExperimentConfig, device):
-    """The constrained env of an experiment (discrete parameters for SARSA)."""
+def make_training_env(cfg: ExperimentConfig | Sequence[ExperimentConfig], device):
+    """The constrained env of an experiment (discrete parameters for SARSA).
+
+    Given several lane-compatible experiments (see :mod:`safe_rl.training.lane_groups`), one
+    env with all their runs as lanes and, for SARSA, a per-lane table of parameter values.
+    """
+    blocks = [cfg] if isinstance(cfg, ExperimentConfig) else list(cfg)
+    merged = merged_config(blocks)
     values = None
-    if cfg.algorithm == "sarsa":
+    if merged.algorithm == "sarsa":
         from safe_rl.systems.registry import make_system
 
-        unit = make_system(cfg.system, **cfg.system_params).param_unit
-        values = [v * unit for v in cfg.sarsa.values]
-    return make_env(cfg.system, num_envs=cfg.runs, integrator=dataclasses.replace(cfg.integrator),
-                    device=device, discrete_values=values, **cfg.system_params)
+        unit = make_system(merged.system, **merged.system_params).param_unit
+        if len(blocks) == 1:
+            values = [v * unit for v in merged.sarsa.values]
+        else:
+            values = torch.tensor([[v * unit for v in b.sarsa.values] for b in blocks for _ in range(b.runs)],
+                                  dtype=torch.float64)
+    return make_env(merged.system, num_envs=merged.runs, integrator=dataclasses.replace(merged.integrator),
+                    device=device, discrete_values=values, **merged.system_params)
 
 
 class _Run:
     """The mutable state of one training run (everything a checkpoint holds)."""
 
-    def __init__(self, cfg: ExperimentConfig, device, fast: bool = True) -> None:
-        self.cfg = cfg
+    def __init__(self, cfg: ExperimentConfig | Sequence[ExperimentConfig], device, fast: bool = True) -> None:
+        self.blocks = [cfg] if isinstance(cfg, ExperimentConfig) else list(cfg)
+        self.cfg = cfg = merged_config(self.blocks)
         self.device = torch.device(device)
-        self.env = make_training_env(cfg, self.device)
+        self.env = make_training_env(self.blocks, self.device)
         self.system = self.env.base_env.system
-        self.generator = torch.Generator(device=self.device).manual_seed(cfg.seed)
+        gens = [torch.Generator(device=self.device).manual_seed(b.seed) for b in self.blocks]
+        self.generator = gens[0] if len(gens) == 1 else LaneGenerators(gens, [b.runs for b in self.blocks])
         self.agent: Agent = build_agent(cfg, self.system, self.generator, self.device, fast=fast)
         n = cfg.runs
         self.trial = torch.zeros(n, dtype=torch.int64, device=self.device)
@@ -132,9 +147,13 @@ class _Run:
         self._any_in_last_trial = bool((self.trial == self.cfg.trials - 1).any())
 
     # ---- checkpoints --------------------------------------------------------------------------
+    @property
+    def fingerprint(self) -> str:
+        return fingerprint(self.blocks[0] if len(self.blocks) == 1 else self.blocks)
+
     def state(self) -> dict:
         return {
-            "fingerprint": fingerprint(self.cfg),
+            "fingerprint": self.fingerprint,
             "root": self.root.to_dict(),
             "networks": {k: v.state_dict() for k, v in self.agent.networks.items()},
             "generator": self.generator.get_state(),
@@ -181,13 +200,39 @@ def train(cfg: ExperimentConfig, *, device: str | torch.device = "cpu", checkpoi
         >>> result.records.end_time.shape
         torch.Size([2, 2])
     """
-    cfg.validate()
+    return train_lanes([cfg], device=device, checkpoint=checkpoint, resume=resume, progress=progress,
+                       max_env_steps=max_env_steps, fast=fast)[0]
+
+
+def train_lanes(configs: Sequence[ExperimentConfig], *, device: str | torch.device = "cpu",
+                checkpoint: str | Path | None = None, resume: bool = False,
+                progress: bool | Callable[[int, int], None] = True, max_env_steps: int | None = None,
+                fast: bool = True) -> list[TrainResult]:
+    """Train several lane-compatible experiments as blocks of lanes of one env.
+
+    Each experiment keeps its own seed and random stream, so its records equal those of
+    :func:`train` on it alone (tested); they differ in wall time only. Which experiments are
+    compatible: :func:`safe_rl.training.lane_groups.check_compatible`. Arguments as for
+    :func:`train`; one checkpoint holds the whole group.
+
+    Example:
+        >>> from safe_rl.training import ExperimentConfig, train_lanes
+        >>> a = ExperimentConfig(name="a", algorithm="sarsa", runs=2, trials=2, seed=1)
+        >>> b = ExperimentConfig(name="b", algorithm="sarsa", runs=1, trials=2, seed=2)
+        >>> b.sarsa.values = [0.5, 1.0]
+        >>> [r.records.end_time.shape[0] for r in train_lanes([a, b], progress=False)]
+        [2, 1]
+    """
+    blocks = list(configs)
+    for c in blocks:
+        c.validate()
     start = time.perf_counter()
-    run = _Run(cfg, device, fast=fast)
+    run = _Run(blocks, device, fast=fast)
+    cfg = run.cfg
     if resume:
         if checkpoint is None:
             raise ValueError("resume needs a checkpoint path")
-        run.load(load_checkpoint(checkpoint, fingerprint(cfg)))
+        run.load(load_checkpoint(checkpoint, run.fingerprint))
         log.info("resumed %s at %d steps", cfg.name, run.env_steps)
     total = cfg.runs * cfg.trials
     bar = _progress(total, cfg.name) if progress is True else None
@@ -213,8 +258,18 @@ def train(cfg: ExperimentConfig, *, device: str | torch.device = "cpu", checkpoi
         bar.close()
     if checkpoint is not None:
         save_checkpoint(checkpoint, run.state())
-    return TrainResult(config=cfg, records=run.records, env_steps=run.env_steps,
-                       lane_steps=int(run.records.steps.sum()), seconds=time.perf_counter() - start)
+    seconds = time.perf_counter() - start
+    if len(blocks) == 1:
+        return [TrainResult(config=blocks[0], records=run.records, env_steps=run.env_steps,
+                            lane_steps=int(run.records.steps.sum()), seconds=seconds)]
+    results = []
+    for block, lanes in zip(blocks, lane_slices(blocks)):
+        records = run.records.lanes(lanes)
+        # the batched steps this block needed alone: until its slowest lane finished
+        env_steps = min(run.env_steps, int(records.steps.sum(1).max()))
+        results.append(TrainResult(config=block, records=records, env_steps=env_steps,
+                                   lane_steps=int(records.steps.sum()), seconds=seconds))
+    return results
 
 
 def _progress(total: int, name: str):

@@ -39,6 +39,10 @@ class TrialRecords:
                    truncated=torch.zeros(runs, trials, dtype=torch.bool, device=device),
                    last_trial_w=torch.full((runs, max_steps), float("nan"), dtype=torch.float64, device=device))
 
+    def lanes(self, index: slice) -> TrialRecords:
+        """The records of some runs (rows), e.g. one experiment's block of a shared env."""
+        return TrialRecords(**{k: v[index].clone() for k, v in self.as_dict().items()})
+
     def as_dict(self) -> dict[str, torch.Tensor]:
         """Field name → tensor."""
         return {f.name: getattr(self, f.name) for f in fields(self)}
