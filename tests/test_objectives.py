@@ -171,7 +171,8 @@ def test_sgd_step_with_given_features_is_bitwise_the_same(algorithm):
     before = [n.weight.clone() for n in own_nets]
     d_own = own.sgd_step(td, *rates)
     feats = (feature_net.features(td["observation"]), feature_net.features(td["next", "observation"]))
-    d_given = given.sgd_step(td, *rates, features=feats)
+    extra = {} if algorithm == "cacla" else {"next_values": feature_net.readout(feats[1])}  # SARSA's Q(s', ·)
+    d_given = given.sgd_step(td, *rates, features=feats, **extra)
     assert torch.equal(d_own, d_given)
     assert all(torch.equal(a.weight, b.weight) for a, b in zip(own_nets, given_nets))
     assert any(not torch.equal(w, n.weight) for w, n in zip(before, own_nets))  # a real update happened

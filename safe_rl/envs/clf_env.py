@@ -126,23 +126,35 @@ class CLFEnv(EnvBase):
     # ---- EnvBase hooks ----------------------------------------------------------------------
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         """Start state for the lanes in ``_reset`` (all lanes without it); keep the others."""
+        mask = None if tensordict is None else tensordict.get("_reset", None)
+        kept = None
+        if mask is not None and "observation" in tensordict.keys():
+            kept = (tensordict.get("observation"), tensordict.get("time"))
+        else:
+            mask = None
+        return TensorDict(self.reset_tensors(mask, kept), batch_size=self.batch_size, device=self.device)
+
+    def reset_tensors(self, mask: torch.Tensor | None = None,
+                      kept: tuple[torch.Tensor, torch.Tensor] | None = None) -> dict[str, torch.Tensor]:
+        """The arithmetic of :meth:`_reset`: start states where ``mask`` (all lanes if ``None``),
+        the ``kept`` ``(observation, time)`` elsewhere, and cleared done flags."""
         n = self.batch_size[0]
         x0 = self.system.start_state(n, dtype=self.dtype, device=self.device)
         t0 = torch.zeros(n, 1, dtype=self.dtype, device=self.device)
-        mask = None if tensordict is None else tensordict.get("_reset", None)
-        if mask is not None and "observation" in tensordict.keys():
+        if mask is not None:
             mask = mask.reshape(n, 1)
-            x0 = torch.where(mask, x0, tensordict.get("observation"))
-            t0 = torch.where(mask, t0, tensordict.get("time"))
+            x0 = torch.where(mask, x0, kept[0])
+            t0 = torch.where(mask, t0, kept[1])
         false = torch.zeros(n, 1, dtype=torch.bool, device=self.device)
-        return TensorDict(observation=x0, time=t0, done=false, terminated=false.clone(),
-                          truncated=false.clone(), batch_size=self.batch_size, device=self.device)
+        return {"observation": x0, "time": t0, "done": false, "terminated": false.clone(), "truncated": false.clone()}
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Integrate one decision interval for every lane with its ``w`` held."""
-        x = tensordict.get("observation")
-        t = tensordict.get("time")
-        action = tensordict.get("action")
+        out = self.step_tensors(tensordict.get("observation"), tensordict.get("time"), tensordict.get("action"))
+        return TensorDict(out, batch_size=self.batch_size, device=self.device)
+
+    def step_tensors(self, x: torch.Tensor, t: torch.Tensor, action: torch.Tensor) -> dict[str, torch.Tensor]:
+        """The arithmetic of :meth:`_step` on plain tensors: the ``next`` entries by key."""
         if action.shape != x.shape[:-1] + (1,):
             raise ValueError(f"action must have shape {tuple(x.shape[:-1]) + (1,)}, got {tuple(action.shape)}")
         w = self.clamp_param(action)
@@ -150,11 +162,8 @@ class CLFEnv(EnvBase):
         hit = result.hit.unsqueeze(-1)
         t_next = t + torch.where(hit, result.hit_time.unsqueeze(-1), torch.full_like(t, self.dt))
         truncated = ~hit & (t_next >= (self.max_steps - 0.5) * self.dt)
-        return TensorDict(
-            observation=self.system.wrap(result.x), time=t_next,
-            reward=torch.full_like(t, -1.0), done=hit | truncated, terminated=hit, truncated=truncated,
-            batch_size=self.batch_size, device=self.device,
-        )
+        return {"observation": self.system.wrap(result.x), "time": t_next, "reward": torch.full_like(t, -1.0),
+                "done": hit | truncated, "terminated": hit, "truncated": truncated}
 
     def clamp_param(self, w: torch.Tensor) -> torch.Tensor:
         """Last line of defence: NaN to the fallback, everything else clamped into range."""

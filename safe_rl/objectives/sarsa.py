@@ -73,8 +73,12 @@ class SARSALoss(TD0Loss):
 
     @torch.no_grad()
     def sgd_step(self, tensordict: TensorDictBase, lr: float, *,
-                 features: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
+                 features: tuple[torch.Tensor, torch.Tensor] | None = None,
+                 next_values: torch.Tensor | None = None) -> torch.Tensor:
         """The SGD step of :meth:`forward` (``reduction="sum"``) in closed form; returns ``δ``.
+
+        ``next_values`` is ``Q(s', ·)`` under the current weights, ``(N, K)``, when the caller
+        already has it (it chose ``a'`` from it); it must be ``readout(φ(s'))``.
 
         ``features=(φ(s), φ(s'))`` passes activations the caller already computed (a training
         loop that chose ``a'`` from ``φ(s')`` and keeps ``φ(s')`` for the next step): the
@@ -90,7 +94,9 @@ class SARSALoss(TD0Loss):
         phi, phi_next = features
         a = tensordict.get(k.action).long().reshape(-1)
         q_sa = net.readout(phi).gather(-1, a.unsqueeze(-1))
-        q_next = net.readout(phi_next).gather(-1, nxt.get(k.action).long().reshape(-1, 1))
+        if next_values is None:
+            next_values = net.readout(phi_next)
+        q_next = next_values.gather(-1, nxt.get(k.action).long().reshape(-1, 1))
         not_terminal = (~nxt.get(k.terminated)).to(q_sa.dtype)
         delta = nxt.get(k.reward) + self.gamma * not_terminal * q_next - q_sa
         mask = learn_mask(tensordict, k.learn, delta)

@@ -60,6 +60,7 @@ class Agent:
     _phi: torch.Tensor | None = field(default=None, init=False, repr=False)  # φ at the current root (fast path)
     _level_key: torch.Tensor | None = field(default=None, init=False, repr=False)  # trial tensor of the cache
     _level_value: torch.Tensor | None = field(default=None, init=False, repr=False)
+    _q_next: torch.Tensor | None = field(default=None, init=False, repr=False)  # SARSA's Q(s', ·) this step
 
     @property
     def chooses_next_action_first(self) -> bool:
@@ -99,9 +100,13 @@ class Agent:
         return net.features(obs)
 
     @torch.no_grad()
-    def _action_from(self, obs: torch.Tensor, phi: torch.Tensor, trial: torch.Tensor) -> torch.Tensor:
+    def _action_from(self, obs: torch.Tensor, phi: torch.Tensor, trial: torch.Tensor,
+                     keep_values: bool = False) -> torch.Tensor:
         if self.chooses_next_action_first:
-            return self.exploration.select(self.networks["qvalue"].readout(phi), self._level(trial))
+            q = self.networks["qvalue"].readout(phi)
+            if keep_values:  # Q(s', ·) before the update: SARSA's target reuses it
+                self._q_next = q
+            return self.exploration.select(q, self._level(trial))
         actor = self.networks["actor"]
         phi_a = phi if self.loss.shares_features else actor.features(obs)
         return self.exploration.sample(actor.readout(phi_a), self._level(trial))
@@ -127,10 +132,11 @@ class Agent:
         obs = nxt.get("observation")
         phi_next = self._features(obs)
         if self.chooses_next_action_first:
-            nxt.set("action", self._action_from(obs, phi_next, trial))
+            nxt.set("action", self._action_from(obs, phi_next, trial, keep_values=True))
         features = (self._phi, phi_next)
         self._phi = phi_next
-        return self.update(td, features=features)
+        next_values, self._q_next = self._q_next, None
+        return self.update(td, features=features, next_values=next_values)
 
     def proceed(self, root: TensorDictBase, trial: torch.Tensor, done: torch.Tensor | None) -> TensorDictBase:
         """The action at the next ``root``; ``done`` marks lanes just reset (``None``: none).
@@ -165,11 +171,12 @@ class Agent:
         if self.fast:
             self._phi = self._features(root.get("observation"))
 
-    def update(self, td: TensorDictBase, features: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
+    def update(self, td: TensorDictBase, features: tuple[torch.Tensor, torch.Tensor] | None = None,
+               next_values: torch.Tensor | None = None) -> torch.Tensor:
         """One online SGD step through the loss module's closed form; returns ``δ``."""
         if self.cfg.algorithm == "cacla":
             return self.loss.sgd_step(td, self.cfg.cacla.alpha_critic, self.cfg.cacla.alpha_actor, features=features)
-        return self.loss.sgd_step(td, self.cfg.sarsa.alpha, features=features)
+        return self.loss.sgd_step(td, self.cfg.sarsa.alpha, features=features, next_values=next_values)
 
 
 def _lanes_mask(done: torch.Tensor, like: torch.Tensor) -> torch.Tensor:

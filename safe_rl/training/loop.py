@@ -23,6 +23,7 @@ import torch
 from tensordict import TensorDict
 
 from safe_rl.envs.factory import make_env
+from safe_rl.envs.lean_step import LeanStep
 from safe_rl.training.agents import Agent, build_agent
 from safe_rl.training.checkpoint import load_checkpoint, save_checkpoint
 from safe_rl.modules.exploration import LaneGenerators
@@ -84,6 +85,9 @@ class _Run:
         self.device = torch.device(device)
         self.env = make_training_env(self.blocks, self.device)
         self.system = self.env.base_env.system
+        # the fast path steps through LeanStep (bitwise env.step, tested) where the env allows
+        self._lean = LeanStep.for_env(self.env) if fast else None
+        self._env_step = self._lean or self.env.step
         gens = [torch.Generator(device=self.device).manual_seed(b.seed) for b in self.blocks]
         self.generator = gens[0] if len(gens) == 1 else LaneGenerators(gens, [b.runs for b in self.blocks])
         self.agent: Agent = build_agent(cfg, self.system, self.generator, self.device, fast=fast)
@@ -99,7 +103,7 @@ class _Run:
     # ---- one step ---------------------------------------------------------------------------
     def step(self) -> None:
         cfg, agent = self.cfg, self.agent
-        td = self.env.step(self.root)
+        td = self._env_step(self.root)
         nxt = td.get("next")
         learning = self.trial < cfg.trials
         td.set("learn", learning.unsqueeze(-1))
@@ -110,7 +114,10 @@ class _Run:
         self.env_steps += 1
         root = nxt.exclude("reward", "done", "terminated", "truncated")
         if any_done:
-            root = self.env.reset(root.set("_reset", done.unsqueeze(-1)))
+            if self._lean is not None:
+                root = self._lean.reset(root, done)
+            else:
+                root = self.env.reset(root.set("_reset", done.unsqueeze(-1)))
         self.root = agent.proceed(root, self.trial, done if any_done else None)
 
     def _account(self, nxt: TensorDict, learning: torch.Tensor, done: torch.Tensor, any_done: bool) -> None:

@@ -63,17 +63,18 @@ class DiscreteParameter(Transform):
         return self.values.shape[-1]
 
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
-        index = tensordict.get(self.action_key)
+        tensordict.set(self.action_key, self.lookup(tensordict.get(self.action_key), tensordict.batch_size))
+        return tensordict
+
+    def lookup(self, index: torch.Tensor, batch_size: torch.Size) -> torch.Tensor:
+        """``w`` of shape ``(*batch_size, 1)`` for the indices (NaN where out of range)."""
         if index.dtype.is_floating_point:
             index = torch.where(torch.isfinite(index), index, -1).long()
-        column = index.reshape(*tensordict.batch_size).clamp(-1, self.num_actions) + 1
+        column = index.reshape(*batch_size).clamp(-1, self.num_actions) + 1
         table = self._padded.to(device=column.device)
         if table.ndim == 1:
-            w = table[column].unsqueeze(-1)
-        else:
-            w = table.gather(-1, column.unsqueeze(-1))
-        tensordict.set(self.action_key, w)
-        return tensordict
+            return table[column].unsqueeze(-1)
+        return table.gather(-1, column.unsqueeze(-1))
 
     def transform_input_spec(self, input_spec: Composite) -> Composite:
         spec = input_spec["full_action_spec", self.action_key]

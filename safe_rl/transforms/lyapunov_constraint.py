@@ -81,37 +81,46 @@ class LyapunovConstraint(Transform):
 
     # ---- inverse: agent -> env --------------------------------------------------------------
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
-        action = tensordict.get(self.action_key)
-        s = self.system
-        w, corrected = sanitize_param(action, s.param_low, s.param_high, s.param_fallback)
+        w, corrected = self.map_action(tensordict.get(self.action_key))
         tensordict.set(self.action_key, w)
         tensordict.set("action_corrected", corrected)
         return tensordict
 
-    # ---- forward: audit the step ------------------------------------------------------------
-    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
-        states = torch.stack((tensordict.get(self.observation_key), next_tensordict.get(self.observation_key)))
+    def map_action(self, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(w, corrected)``: any action mapped into the family's range (what the inverse writes)."""
+        s = self.system
+        return sanitize_param(action, s.param_low, s.param_high, s.param_fallback)
+
+    def audit(self, state: torch.Tensor, next_state: torch.Tensor, applied: torch.Tensor,
+              corrected: torch.Tensor) -> dict[str, torch.Tensor]:
+        """The audit entries of a step from ``state`` to ``next_state`` (what :meth:`_step` writes)."""
+        states = torch.stack((state, next_state))
         l_before, l_after = self.system.lyapunov(states).unsqueeze(-1).unbind(0)  # one pass for both
         violation = l_after > torch.clamp_min(l_before, 0.0) + self.tolerance
+        return {"lyapunov_before": l_before, "lyapunov": l_after, "lyapunov_decrease": l_before - l_after,
+                "lyapunov_violation": violation, "action_corrected": corrected, "applied_param": applied}
+
+    # ---- forward: audit the step ------------------------------------------------------------
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        state = tensordict.get(self.observation_key)
         corrected = tensordict.get("action_corrected", None)
         if corrected is None:  # the inverse did not run (e.g. a replay of stored steps)
-            corrected = torch.zeros_like(violation)
-        next_tensordict.update({
-            "lyapunov_before": l_before, "lyapunov": l_after, "lyapunov_decrease": l_before - l_after,
-            "lyapunov_violation": violation, "action_corrected": corrected,
-            "applied_param": tensordict.get(self.action_key),
-        })
+            corrected = torch.zeros(*state.shape[:-1], 1, dtype=torch.bool, device=state.device)
+        next_tensordict.update(self.audit(state, next_tensordict.get(self.observation_key),
+                                          tensordict.get(self.action_key), corrected))
         return next_tensordict
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
-        lyap = self.system.lyapunov(tensordict_reset.get(self.observation_key)).unsqueeze(-1)
-        false = torch.zeros_like(lyap, dtype=torch.bool)
-        tensordict_reset.update({
-            "lyapunov_before": lyap, "lyapunov": lyap, "lyapunov_decrease": torch.zeros_like(lyap),
-            "lyapunov_violation": false, "action_corrected": false.clone(),
-            "applied_param": torch.zeros_like(lyap),
-        })
+        tensordict_reset.update(self.reset_audit(tensordict_reset.get(self.observation_key)))
         return tensordict_reset
+
+    def reset_audit(self, state: torch.Tensor) -> dict[str, torch.Tensor]:
+        """The audit entries at a reset state (what :meth:`_reset` writes)."""
+        lyap = self.system.lyapunov(state).unsqueeze(-1)
+        false = torch.zeros_like(lyap, dtype=torch.bool)
+        return {"lyapunov_before": lyap, "lyapunov": lyap, "lyapunov_decrease": torch.zeros_like(lyap),
+                "lyapunov_violation": false, "action_corrected": false.clone(),
+                "applied_param": torch.zeros_like(lyap)}
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Outside an env (e.g. on stored data) the transform only sanitizes the action."""
