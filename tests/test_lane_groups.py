@@ -41,16 +41,21 @@ def test_blocks_of_one_env_train_exactly_as_alone():
 
 
 def test_a_resumed_group_equals_the_uninterrupted_one(tmp_path):
-    configs = [_block(*b) for b in BLOCKS[:2]]
+    """Interrupted before and after the first block finished (and was dropped from the env)."""
+    configs = [_block(*b) for b in BLOCKS]
     full = train_lanes(configs, progress=False)
-    ckpt = tmp_path / "group.pt"
-    steps = max(r.env_steps for r in full)
-    train_lanes(configs, checkpoint=ckpt, progress=False, max_env_steps=steps // 2)
-    resumed = train_lanes(configs, checkpoint=ckpt, resume=True, progress=False)
-    for a, b in zip(full, resumed):
-        _equal(a.records, b.records)
+    first_done = min(r.env_steps for r in full)
+    assert first_done < max(r.env_steps for r in full)  # one block finishes (and leaves) early
+    for i, stop in enumerate((first_done // 2, first_done + 5)):
+        ckpt = tmp_path / f"group{i}.pt"
+        train_lanes(configs, checkpoint=ckpt, progress=False, max_env_steps=stop)
+        assert ("finished" in torch.load(ckpt, weights_only=True)) == (stop > first_done)
+        resumed = train_lanes(configs, checkpoint=ckpt, resume=True, progress=False)
+        for a, b in zip(full, resumed):
+            _equal(a.records, b.records)
+            assert a.env_steps == b.env_steps
     # a group's checkpoint does not resume a single experiment
-    with pytest.raises(Exception, match="different experiment|fingerprint|does not belong"):
+    with pytest.raises(Exception, match="different experiment|fingerprint|does not belong|belongs to"):
         train(configs[0], checkpoint=ckpt, resume=True, progress=False)
 
 

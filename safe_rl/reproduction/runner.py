@@ -9,7 +9,8 @@ import time
 from pathlib import Path
 
 from safe_rl.training.config import ExperimentConfig
-from safe_rl.training.lane_groups import group_configs, group_name, merged_config
+from safe_rl.reproduction.schedule import plan
+from safe_rl.training.lane_groups import group_name, merged_config
 from safe_rl.training.records import TrialRecords
 
 log = logging.getLogger(__name__)
@@ -74,65 +75,41 @@ class _BarCallback:
 
 
 def _worker(args) -> list[dict]:
-    group, out_dir, resume, device, progress, position = args
-    return run_experiment(group, out_dir, resume=resume, device=device, progress=progress, position=position,
-                          threads=1)
-
-
-def expected_cost(group: list[ExperimentConfig]) -> float:
-    """A relative cost estimate for scheduling: the slowest member's paper end-time × trials,
-    plus a quarter for every further block of lanes (measured: 60 lanes cost ≈1.4× 20)."""
-    slowest = max((c.paper_end_time or 0.0) for c in group)
-    return slowest * group[0].trials * (1.0 + 0.25 * (len(group) - 1))
+    groups, out_dir, resume, device, progress, position = args
+    timings = []
+    for group in groups:  # one after the other, each group one env
+        timings += run_experiment(group, out_dir, resume=resume, device=device, progress=progress,
+                                  position=position, threads=1)
+    return timings
 
 
 def run_suite(configs: list[ExperimentConfig], out_dir: str | Path, *, resume: bool = False,
               workers: int | None = None, device: str = "cpu", progress: bool = True,
               share_lanes: bool = True) -> list[dict]:
-    """Run every experiment (longest first over ``workers`` processes); returns timings.
+    """Run every experiment over ``workers`` processes (one thread each); returns timings.
 
-    With ``share_lanes`` experiments that differ only in seed, values and name (SARSA 1, 3
-    and 4 of Table 1) train as blocks of lanes of one env (:func:`~safe_rl.training.train_lanes`):
-    the same records as alone, for less than the per-step overhead of separate runs.
+    The schedule (:func:`safe_rl.reproduction.schedule.plan`) chooses which experiments train
+    as blocks of lanes of one env (:func:`~safe_rl.training.train_lanes`: the same records as
+    alone) and which worker runs which group, for the smallest predicted wall time;
+    ``share_lanes=False`` runs every experiment in its own env.
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    workers = workers or max(1, os.cpu_count() or 1)
-    groups = group_configs(configs) if share_lanes else [[c] for c in configs]
-    if share_lanes and workers > 1:  # (Table 1: SARSA 2's 263k sequential steps are the critical path)
-        groups = _keep_longest_alone(groups)
-    workers = min(workers, len(groups))
-    order = sorted(groups, key=lambda g: -expected_cost(g))  # longest first: the workers finish together
-    jobs = [(g, out_dir, resume, device, progress, i % max(workers, 1)) for i, g in enumerate(order)]
+    schedule = plan(configs, workers or max(1, os.cpu_count() or 1), share_lanes=share_lanes)
+    for i, groups in enumerate(schedule):
+        log.info("worker %d: %s", i, " then ".join(group_name(g) for g in groups))
+    jobs = [(groups, out_dir, resume, device, progress, i) for i, groups in enumerate(schedule)]
     start = time.perf_counter()
-    if workers == 1:
+    if len(jobs) == 1:
         per_job = [_worker(j) for j in jobs]
     else:
         ctx = mp.get_context("spawn")
-        with ctx.Pool(workers) as pool:
+        with ctx.Pool(len(jobs)) as pool:
             per_job = pool.map(_worker, jobs, chunksize=1)
     timings = [t for job in per_job for t in job]
     timings.sort(key=lambda t: [c.name for c in configs].index(t["name"]))
     log.info("suite finished in %.1f s", time.perf_counter() - start)
     return timings
-
-
-def _keep_longest_alone(groups: list[list[ExperimentConfig]]) -> list[list[ExperimentConfig]]:
-    """Take the experiment with the longest expected trials out of its group.
-
-    Its steps are sequential whatever the lanes, so it bounds the suite's wall time; sharing
-    its env would only make each of those steps dearer.
-    """
-    everything = [c for g in groups for c in g]
-    longest = max(everything, key=lambda c: c.paper_end_time or 0.0)
-    out = []
-    for g in groups:
-        rest = [c for c in g if c is not longest]
-        if len(rest) < len(g):
-            out.append([longest])
-        if rest:
-            out.append(rest)
-    return out
 
 
 def load_records(out_dir: str | Path, configs: list[ExperimentConfig]) -> dict[str, TrialRecords]:

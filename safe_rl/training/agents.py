@@ -166,6 +166,13 @@ class Agent:
             fresh = torch.where(_lanes_mask(done, fresh), fresh, root.get("action"))
         return root.set("action", fresh)
 
+    @torch.no_grad()
+    def take_lanes(self, other: Agent, lanes: torch.Tensor) -> None:
+        """Continue ``other``'s runs ``lanes`` (its weights and cached ``φ``) in this agent."""
+        for name, net in self.networks.items():
+            net.weight.copy_(other.networks[name].weight[lanes])
+        self._phi = None if other._phi is None else other._phi[lanes]
+
     def resume(self, root: TensorDictBase) -> None:
         """Rebuild the cached ``φ`` after loading a checkpoint (bitwise what it was)."""
         if self.fast:

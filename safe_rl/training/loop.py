@@ -25,7 +25,7 @@ from tensordict import TensorDict
 from safe_rl.envs.factory import make_env
 from safe_rl.envs.lean_step import LeanStep
 from safe_rl.training.agents import Agent, build_agent
-from safe_rl.training.checkpoint import load_checkpoint, save_checkpoint
+from safe_rl.training.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from safe_rl.modules.exploration import LaneGenerators
 from safe_rl.training.config import ExperimentConfig
 from safe_rl.training.lane_groups import lane_slices, merged_config
@@ -77,21 +77,22 @@ def make_training_env(cfg: ExperimentConfig | Sequence[ExperimentConfig], device
 
 
 class _Run:
-    """The mutable state of one training run (everything a checkpoint holds)."""
+    """The mutable state of one training run (everything a checkpoint holds).
+
+    With several lane-compatible experiments (blocks of lanes), a block whose runs have all
+    finished their trials is dropped from the env (:meth:`drop_finished_blocks`): its records
+    are final, and the others no longer pay for its idle lanes. Every lane's arithmetic is
+    independent of the other lanes, so this changes no result (tested).
+    """
 
     def __init__(self, cfg: ExperimentConfig | Sequence[ExperimentConfig], device, fast: bool = True) -> None:
-        self.blocks = [cfg] if isinstance(cfg, ExperimentConfig) else list(cfg)
-        self.cfg = cfg = merged_config(self.blocks)
+        self.all_blocks = [cfg] if isinstance(cfg, ExperimentConfig) else list(cfg)
         self.device = torch.device(device)
-        self.env = make_training_env(self.blocks, self.device)
-        self.system = self.env.base_env.system
-        # the fast path steps through LeanStep (bitwise env.step, tested) where the env allows
-        self._lean = LeanStep.for_env(self.env) if fast else None
-        self._env_step = self._lean or self.env.step
-        gens = [torch.Generator(device=self.device).manual_seed(b.seed) for b in self.blocks]
-        self.generator = gens[0] if len(gens) == 1 else LaneGenerators(gens, [b.runs for b in self.blocks])
-        self.agent: Agent = build_agent(cfg, self.system, self.generator, self.device, fast=fast)
-        n = cfg.runs
+        self.fast = fast
+        self.finished: dict[str, TrialRecords] = {}  # blocks done and dropped from the env
+        self._generators = {b.name: torch.Generator(device=self.device).manual_seed(b.seed) for b in self.all_blocks}
+        self._build(self.all_blocks)
+        cfg, n = self.cfg, self.cfg.runs
         self.trial = torch.zeros(n, dtype=torch.int64, device=self.device)
         self.acc = {k: torch.zeros(n, dtype=torch.float64, device=self.device) for k in ACCUMULATORS}
         self.records = TrialRecords.empty(n, cfg.trials, self.env.base_env.max_steps, self.device)
@@ -99,6 +100,54 @@ class _Run:
         self.next_checkpoint = cfg.checkpoint_every
         self._any_in_last_trial = cfg.trials == 1  # some lane is in its last trial
         self.root = self.agent.start(self.env.reset(), self.trial)
+
+    def _build(self, blocks: list[ExperimentConfig]) -> None:
+        """Env, generator(s) and agent for ``blocks`` (fresh weights)."""
+        self.blocks = list(blocks)
+        self.cfg = merged_config(self.blocks)
+        self.env = make_training_env(self.blocks, self.device)
+        self.system = self.env.base_env.system
+        # the fast path steps through LeanStep (bitwise env.step, tested) where the env allows
+        self._lean = LeanStep.for_env(self.env) if self.fast else None
+        self._env_step = self._lean or self.env.step
+        gens = [self._generators[b.name] for b in self.blocks]
+        self.generator = gens[0] if len(gens) == 1 else LaneGenerators(gens, [b.runs for b in self.blocks])
+        self.agent: Agent = build_agent(self.cfg, self.system, self.generator, self.device, fast=self.fast)
+
+    # ---- blocks ----------------------------------------------------------------------------------
+    def trials_done(self) -> int:
+        """Trials finished over all runs (dropped blocks included)."""
+        dropped = sum(r.end_time.numel() for r in self.finished.values())
+        return dropped + int(self.trial.clamp_max(self.cfg.trials).sum())
+
+    def drop_finished_blocks(self) -> bool:
+        """Take the blocks whose runs all finished out of the env (not the last one)."""
+        if len(self.blocks) < 2:
+            return False
+        slices = lane_slices(self.blocks)
+        done = [b.name for b, lanes in zip(self.blocks, slices) if bool((self.trial[lanes] >= self.cfg.trials).all())]
+        if not done or len(done) == len(self.blocks):
+            return False
+        for b, lanes in zip(self.blocks, slices):
+            if b.name in done:
+                self.finished[b.name] = self.records.lanes(lanes)
+        keep = torch.cat([torch.arange(lanes.start, lanes.stop, device=self.device)
+                          for b, lanes in zip(self.blocks, slices) if b.name not in done])
+        old_agent, old_root = self.agent, self.root
+        self._build([b for b in self.blocks if b.name not in done])
+        self.agent.take_lanes(old_agent, keep)
+        self.root = old_root[keep]
+        self.trial = self.trial[keep]
+        self.acc = {k: v[keep] for k, v in self.acc.items()}
+        self.records = TrialRecords.from_dict({k: v[keep] for k, v in self.records.as_dict().items()})
+        self._any_in_last_trial = bool((self.trial == self.cfg.trials - 1).any())
+        return True
+
+    def block_results(self) -> list[tuple[ExperimentConfig, TrialRecords]]:
+        """Every experiment's records, in the order given."""
+        live = dict(zip([b.name for b in self.blocks], lane_slices(self.blocks)))
+        return [(b, self.finished[b.name] if b.name in self.finished else self.records.lanes(live[b.name]))
+                for b in self.all_blocks]
 
     # ---- one step ---------------------------------------------------------------------------
     def step(self) -> None:
@@ -156,10 +205,10 @@ class _Run:
     # ---- checkpoints --------------------------------------------------------------------------
     @property
     def fingerprint(self) -> str:
-        return fingerprint(self.blocks[0] if len(self.blocks) == 1 else self.blocks)
+        return fingerprint(self.all_blocks[0] if len(self.all_blocks) == 1 else self.all_blocks)
 
     def state(self) -> dict:
-        return {
+        state = {
             "fingerprint": self.fingerprint,
             "root": self.root.to_dict(),
             "networks": {k: v.state_dict() for k, v in self.agent.networks.items()},
@@ -167,8 +216,19 @@ class _Run:
             "trial": self.trial, "acc": self.acc, "records": self.records.as_dict(),
             "env_steps": self.env_steps, "next_checkpoint": self.next_checkpoint,
         }
+        if self.finished:
+            state["finished"] = {name: r.as_dict() for name, r in self.finished.items()}
+        return state
 
     def load(self, data: dict) -> None:
+        finished = data.get("finished", {})
+        if finished:  # the checkpoint was taken after some blocks were dropped: drop them too
+            names = [b.name for b in self.all_blocks]
+            if not set(finished) < set(names):
+                raise CheckpointError(f"checkpoint names finished experiments {sorted(finished)} not in {names}")
+            self.finished = {k: TrialRecords.from_dict({f: v.to(self.device) for f, v in r.items()})
+                             for k, r in finished.items()}
+            self._build([b for b in self.all_blocks if b.name not in finished])
         self.root = TensorDict(data["root"], batch_size=self.env.batch_size, device=self.device)
         for k, net in self.agent.networks.items():
             net.load_state_dict(data["networks"][k])
@@ -244,15 +304,16 @@ def train_lanes(configs: Sequence[ExperimentConfig], *, device: str | torch.devi
     total = cfg.runs * cfg.trials
     bar = _progress(total, cfg.name) if progress is True else None
     callback = progress if callable(progress) else None
-    done_before = int(run.trial.clamp_max(cfg.trials).sum())
+    done_before = run.trials_done()
     if bar is not None:
         bar.update(done_before)
     while bool((run.trial < cfg.trials).any()):
         if max_env_steps is not None and run.env_steps >= max_env_steps:
             break
         run.step()
-        done_now = int(run.trial.clamp_max(cfg.trials).sum())
+        done_now = run.trials_done()
         if done_now != done_before:
+            run.drop_finished_blocks()
             if bar is not None:
                 bar.update(done_now - done_before)
             if callback is not None:
@@ -270,8 +331,7 @@ def train_lanes(configs: Sequence[ExperimentConfig], *, device: str | torch.devi
         return [TrainResult(config=blocks[0], records=run.records, env_steps=run.env_steps,
                             lane_steps=int(run.records.steps.sum()), seconds=seconds)]
     results = []
-    for block, lanes in zip(blocks, lane_slices(blocks)):
-        records = run.records.lanes(lanes)
+    for block, records in run.block_results():
         # the batched steps this block needed alone: until its slowest lane finished
         env_steps = min(run.env_steps, int(records.steps.sum(1).max()))
         results.append(TrainResult(config=block, records=records, env_steps=env_steps,
