@@ -6,7 +6,7 @@ at a time in a Python loop, ``scipy.integrate.solve_ivp`` (RK45) per 0.25 s inte
 feedback law, and a numpy RBF CACLA update. Both are measured in the same process; the ratio is
 printed.
 
-    python benchmarks/bench_training.py [--runs 20] [--trials 30] [--ref-steps 300]
+    python benchmarks/bench_training.py [--runs 20] [--trials 30] [--ref-steps 300] [--compare-compiled]
 """
 
 from __future__ import annotations
@@ -62,14 +62,17 @@ def reference_cacla(steps: int, seed: int = 0) -> float:
     return steps / (time.perf_counter() - start)
 
 
-def ours(runs: int, trials: int, compile_: bool, algorithm: str = "cacla", fast: bool = True) -> tuple[float, float]:
+def ours(runs: int, trials: int, integrator: str, algorithm: str = "cacla", fast: bool = True) -> tuple[float, float]:
     """``(lane-steps/s, seconds)`` of the real training loop, after a warm-up (compilation).
 
-    ``fast=False`` runs the agent's plain path (every action through the policy modules, the
-    loss computing its own features): the same records, bitwise.
+    ``integrator``: ``native`` (the C interval, the shipped configs' choice), ``compiled``
+    (torch RK4 chunks under ``torch.compile``) or ``eager``. ``fast=False`` runs the plain path
+    (every action through the policy modules, the loss computing its own features, TorchRL's
+    ``env.step``): the same records, bitwise.
     """
     cfg = ExperimentConfig(name="bench", algorithm=algorithm, runs=runs, trials=trials, seed=0, checkpoint_every=10**6)
-    cfg.integrator = dataclasses.replace(cfg.integrator, method="rk4", substeps=40, chunk=10, compile=compile_)
+    cfg.integrator = dataclasses.replace(cfg.integrator, method="rk4", substeps=40, chunk=10,
+                                         compile=integrator == "compiled", native=integrator == "native")
     train(dataclasses.replace(cfg, trials=2), progress=False, fast=fast)  # warm-up / compile
     result = train(cfg, progress=False, fast=fast)
     return result.lane_steps / result.seconds, result.seconds
@@ -81,18 +84,23 @@ def main() -> None:
     parser.add_argument("--trials", type=int, default=30)
     parser.add_argument("--ref-steps", type=int, default=300)
     parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--no-compile", action="store_true")
+    parser.add_argument("--integrator", choices=("native", "compiled", "eager"), default="native")
+    parser.add_argument("--compare-compiled", action="store_true",
+                        help="also time the torch.compile'd RK4 chunks (a cold compile takes minutes)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     ref = reference_cacla(args.ref_steps)
-    rate, seconds = ours(args.runs, args.trials, not args.no_compile)
-    plain_rate, plain_seconds = ours(args.runs, args.trials, not args.no_compile, fast=False)
-    integ = "compiled" if not args.no_compile else "eager"
+    rate, seconds = ours(args.runs, args.trials, args.integrator)
+    plain_rate, plain_seconds = ours(args.runs, args.trials, args.integrator, fast=False)
     print(f"reference (1 lane, scipy solve_ivp per interval, numpy RBF): {ref:10.1f} lane-steps/s")
-    print(f"safe_rl   ({args.runs} lanes, rk4x40 {integ}, {args.threads} thread): {rate:10.1f} lane-steps/s  "
+    print(f"safe_rl   ({args.runs} lanes, rk4x40 {args.integrator}, {args.threads} thread): {rate:10.1f} lane-steps/s  "
           f"({seconds:.1f} s for {args.runs}x{args.trials} trials)")
-    print(f"  same, agent's plain path (policy modules, loss features): {plain_rate:10.1f} lane-steps/s  "
+    print(f"  same, plain path (policy modules, loss features, TorchRL env.step): {plain_rate:10.1f} lane-steps/s  "
           f"({plain_seconds:.1f} s)")
+    if args.compare_compiled and args.integrator != "compiled":
+        comp_rate, comp_seconds = ours(args.runs, args.trials, "compiled")
+        print(f"  same, torch.compile'd RK4 chunks instead: {comp_rate:10.1f} lane-steps/s  ({comp_seconds:.1f} s); "
+              f"{args.integrator} {rate / comp_rate:.2f}x")
     print(f"ratio: {rate / ref:.1f}x the reference; fast path {rate / plain_rate:.2f}x the plain path")
 
 

@@ -102,7 +102,8 @@ class RBFNetwork(nn.Module):
             if period is not None:
                 d = torch.remainder(d + 0.5 * period, period) - 0.5 * period
             arg = d * d * getattr(self, f"inv_width_{j}")
-            g = torch.exp(-arg).masked_fill_(arg > flush, 0.0)
+            far = arg > flush
+            g = arg.neg_().exp_().masked_fill_(far, 0.0)  # in place: exp(-arg), 0 beyond the flush
             phi = g if phi is None else (phi.unsqueeze(-1) * g.unsqueeze(-2)).flatten(-2)
         if self.normalize:
             phi = phi / phi.sum(-1, keepdim=True).clamp_min(1e-300)

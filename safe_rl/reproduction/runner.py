@@ -76,6 +76,9 @@ class _BarCallback:
 
 def _worker(args) -> list[dict]:
     groups, out_dir, resume, device, progress, position = args
+    cores = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
+    if len(cores) > 1:  # one core per worker: no migrations, each keeps its caches warm
+        os.sched_setaffinity(0, {cores[position % len(cores)]})
     timings = []
     for group in groups:  # one after the other, each group one env
         timings += run_experiment(group, out_dir, resume=resume, device=device, progress=progress,

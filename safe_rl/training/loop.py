@@ -98,7 +98,7 @@ class _Run:
         self.records = TrialRecords.empty(n, cfg.trials, self.env.base_env.max_steps, self.device)
         self.env_steps = 0
         self.next_checkpoint = cfg.checkpoint_every
-        self._any_in_last_trial = cfg.trials == 1  # some lane is in its last trial
+        self._trials_updated()
         self.root = self.agent.start(self.env.reset(), self.trial)
 
     def _build(self, blocks: list[ExperimentConfig]) -> None:
@@ -140,7 +140,7 @@ class _Run:
         self.trial = self.trial[keep]
         self.acc = {k: v[keep] for k, v in self.acc.items()}
         self.records = TrialRecords.from_dict({k: v[keep] for k, v in self.records.as_dict().items()})
-        self._any_in_last_trial = bool((self.trial == self.cfg.trials - 1).any())
+        self._trials_updated()
         return True
 
     def block_results(self) -> list[tuple[ExperimentConfig, TrialRecords]]:
@@ -149,13 +149,21 @@ class _Run:
         return [(b, self.finished[b.name] if b.name in self.finished else self.records.lanes(live[b.name]))
                 for b in self.all_blocks]
 
+    def _trials_updated(self) -> None:
+        """Refresh what depends only on the trial counters (they change when trials end)."""
+        self.learning = self.trial < self.cfg.trials
+        self._learn_column = self.learning.unsqueeze(-1)
+        self.all_done = not bool(self.learning.any())
+        self._any_in_last_trial = bool((self.trial == self.cfg.trials - 1).any())
+        self.trials_changed = True  # for the loop: progress, dropping blocks, checkpoints
+
     # ---- one step ---------------------------------------------------------------------------
     def step(self) -> None:
         cfg, agent = self.cfg, self.agent
         td = self._env_step(self.root)
         nxt = td.get("next")
-        learning = self.trial < cfg.trials
-        td.set("learn", learning.unsqueeze(-1))
+        learning = self.learning
+        td.set("learn", self._learn_column)
         agent.learn(td, self.trial)  # SARSA: a' at s' first (its on-policy target); then the update
         done = nxt.get("done").squeeze(-1)
         any_done = bool(done.any())
@@ -178,14 +186,15 @@ class _Run:
             lanes = torch.arange(n, device=self.device)
             rec.last_trial_w[lanes[last], col[last]] = applied[last]
         acc["ret"] += nxt.get("reward").squeeze(-1)
-        acc["violations"] += nxt.get("lyapunov_violation").squeeze(-1).to(torch.float64)
-        acc["corrections"] += nxt.get("action_corrected").squeeze(-1).to(torch.float64)
+        acc["violations"] += nxt.get("lyapunov_violation").squeeze(-1)  # bool into float64: +0 or +1
+        acc["corrections"] += nxt.get("action_corrected").squeeze(-1)
         acc["w_sum"] += applied
         acc["steps"] += 1
         if not any_done:
             return
         ended = done & learning
-        if bool(ended.any()):
+        any_ended = bool(ended.any())
+        if any_ended:
             lanes = torch.arange(n, device=self.device)[ended]
             col = self.trial[ended]
             term = nxt.get("terminated").squeeze(-1)[ended]
@@ -199,8 +208,9 @@ class _Run:
             rec.truncated[lanes, col] = ~term
         for v in acc.values():
             v[done] = 0.0
-        self.trial = torch.where(ended, self.trial + 1, self.trial)
-        self._any_in_last_trial = bool((self.trial == self.cfg.trials - 1).any())
+        if any_ended:
+            self.trial = torch.where(ended, self.trial + 1, self.trial)
+            self._trials_updated()
 
     # ---- checkpoints --------------------------------------------------------------------------
     @property
@@ -238,7 +248,7 @@ class _Run:
         self.records = TrialRecords.from_dict({k: v.to(self.device) for k, v in data["records"].items()})
         self.env_steps = int(data["env_steps"])
         self.next_checkpoint = int(data["next_checkpoint"])
-        self._any_in_last_trial = bool((self.trial == self.cfg.trials - 1).any())
+        self._trials_updated()
         self.agent.resume(self.root)
 
 
@@ -307,18 +317,20 @@ def train_lanes(configs: Sequence[ExperimentConfig], *, device: str | torch.devi
     done_before = run.trials_done()
     if bar is not None:
         bar.update(done_before)
-    while bool((run.trial < cfg.trials).any()):
+    while not run.all_done:
         if max_env_steps is not None and run.env_steps >= max_env_steps:
             break
+        run.trials_changed = False
         run.step()
+        if not run.trials_changed:  # (a flag, so most steps pay for no device sync here)
+            continue
         done_now = run.trials_done()
-        if done_now != done_before:
-            run.drop_finished_blocks()
-            if bar is not None:
-                bar.update(done_now - done_before)
-            if callback is not None:
-                callback(done_now, total)
-            done_before = done_now
+        run.drop_finished_blocks()
+        if bar is not None:
+            bar.update(done_now - done_before)
+        if callback is not None:
+            callback(done_now, total)
+        done_before = done_now
         if checkpoint is not None and int(run.trial.min()) >= run.next_checkpoint:
             run.next_checkpoint += cfg.checkpoint_every
             save_checkpoint(checkpoint, run.state())
