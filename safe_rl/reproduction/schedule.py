@@ -19,8 +19,9 @@ from safe_rl.training.config import ExperimentConfig
 from safe_rl.training.lane_groups import lane_key
 
 #: the cost of one more lane in a step, relative to the step's fixed cost (measured on the
-#: pendulum: 1.05 ms fixed + 0.039 ms per lane, one thread, REPRODUCTION.md "Cost")
-LANE_COST = 0.037
+#: pendulum, SARSA, one thread: 1.05 / 1.60 / 2.36 ms per step at 1 / 20 / 60 lanes, i.e.
+#: about 1.22 ms fixed + 0.019 ms per lane; REPRODUCTION.md "Cost")
+LANE_COST = 0.016
 
 
 def expected_steps(cfg: ExperimentConfig) -> float:
