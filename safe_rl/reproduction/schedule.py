@@ -18,10 +18,12 @@ from typing import Iterator
 from safe_rl.training.config import ExperimentConfig
 from safe_rl.training.lane_groups import lane_key
 
-#: the cost of one more lane in a step, relative to the step's fixed cost (measured on the
-#: pendulum, SARSA, one thread: 1.05 / 1.60 / 2.36 ms per step at 1 / 20 / 60 lanes, i.e.
-#: about 1.22 ms fixed + 0.019 ms per lane; REPRODUCTION.md "Cost")
-LANE_COST = 0.016
+#: the cost of one more lane in a step, relative to the step's fixed cost. Alone, one process
+#: measured 1.05 / 1.60 / 2.36 ms per step at 1 / 20 / 60 lanes (0.016); with both workers
+#: busy, lanes cost more (they share caches and memory bandwidth): SARSA 2 alone (20 lanes)
+#: 1.99 ms per step and SARSA 1+3+4 (60 lanes, blocks leaving at 96k and 108k steps) 467 s
+#: for 139k steps give ≈1.06 ms + 0.047 ms per lane (REPRODUCTION.md, "Cost")
+LANE_COST = 0.044
 
 
 def expected_steps(cfg: ExperimentConfig) -> float:
