@@ -117,3 +117,14 @@ def test_exploration_tensor_methods_draw_what_forward_draws():
     via_td = [a(TensorDict(param_mean=loc, exploration_sigma=sigma, batch_size=[7]))["action"] for _ in range(3)]
     assert all(torch.equal(x, b.sample(loc, sigma)) for x in via_td)
     assert not torch.equal(via_td[0], via_td[1])
+
+
+def test_features_differentiate_in_the_input_and_match_the_no_grad_values():
+    """Activations are computed in place when no gradient is needed: the same numbers either way."""
+    net = RBFNetwork(**GRID)
+    x = torch.tensor([[0.3, -1.2], [3.0, 2.9]], dtype=torch.float64, requires_grad=True)
+    phi = net.features(x)
+    with torch.no_grad():
+        assert torch.equal(net.features(x.detach()), phi.detach())
+    phi.sum().backward()
+    assert x.grad is not None and torch.isfinite(x.grad).all() and x.grad.abs().sum() > 0

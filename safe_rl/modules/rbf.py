@@ -103,7 +103,10 @@ class RBFNetwork(nn.Module):
                 d = torch.remainder(d + 0.5 * period, period) - 0.5 * period
             arg = d * d * getattr(self, f"inv_width_{j}")
             far = arg > flush
-            g = arg.neg_().exp_().masked_fill_(far, 0.0)  # in place: exp(-arg), 0 beyond the flush
+            if arg.requires_grad:  # (autograd needs exp's output untouched)
+                g = torch.exp(-arg).masked_fill(far, 0.0)
+            else:  # the same numbers, in place: exp(-arg), 0 beyond the flush
+                g = arg.neg_().exp_().masked_fill_(far, 0.0)
             phi = g if phi is None else (phi.unsqueeze(-1) * g.unsqueeze(-2)).flatten(-2)
         if self.normalize:
             phi = phi / phi.sum(-1, keepdim=True).clamp_min(1e-300)
