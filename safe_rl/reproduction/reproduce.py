@@ -9,6 +9,7 @@ from pathlib import Path
 
 from safe_rl.reproduction.report import table_rows, write_figures, write_table
 from safe_rl.reproduction.runner import load_records, quick_configs, run_suite
+from safe_rl.systems.registry import make_system
 from safe_rl.training.config import load_suite
 
 log = logging.getLogger(__name__)
@@ -22,41 +23,56 @@ def reproduce(suite_path: str | Path, out_dir: str | Path, *, quick: bool = Fals
         >>> from safe_rl.reproduction import reproduce
         >>> summary = reproduce("configs/table1.yaml", "/tmp/quick", quick=True, progress=False)  # doctest: +SKIP
     """
-    from safe_rl.evaluation import rollout_constant
-    from safe_rl.systems.pendulum import Pendulum
-    from safe_rl.systems.registry import make_system
-
     suite, configs = load_suite(suite_path)
     if quick:
         configs = quick_configs(configs)
     out_dir = Path(out_dir)
     earlier = _earlier_train_seconds(out_dir) if resume else 0.0
     start = time.perf_counter()
-    timings = run_suite(configs, out_dir, resume=resume, workers=workers, progress=progress, device=device)
+    reference: dict = {}  # the constant-w rows and the bounds: they do not depend on training
+
+    def reference_rows() -> None:
+        t0 = time.perf_counter()
+        reference["baselines"], reference["bounds"] = _reference_rows(suite, configs)
+        reference["seconds"] = time.perf_counter() - t0
+
+    # computed while the last worker finishes (a core is free then), or after the suite
+    timings = run_suite(configs, out_dir, resume=resume, workers=workers, progress=progress, device=device,
+                        while_waiting=reference_rows)
     train_seconds = time.perf_counter() - start
+    if not reference:
+        reference_rows()
+    baselines, bounds = reference["baselines"], reference["bounds"]
     records = load_records(out_dir, configs)
     rows = table_rows(configs, records)
-    system = configs[0].system
-    unit = make_system(system, **configs[0].system_params).param_unit
-    baselines = []
-    for frac in suite.baselines:
-        s = rollout_constant(system, frac * unit)
-        baselines.append((f"constant w = {frac:g}·u_max", s.end_time))
-    from safe_rl.bounds import shooting_bound, time_optimal_bounds
-
-    sys_ = make_system(system, **configs[0].system_params)
-    rows_bound = time_optimal_bounds(sys_)
-    if isinstance(sys_, Pendulum):  # no closed form: the shooting solve, seeded by the fastest baseline
-        rows_bound.append(shooting_bound(sys_, max(suite.baselines) * unit))
-    bounds = [(f"{b.label} ({b.kind})", b.end_time) for b in rows_bound]
+    unit = make_system(configs[0].system, **configs[0].system_params).param_unit
     write_table(rows, baselines, out_dir, bounds)
     write_figures(configs, records, out_dir, unit)
     # a resumed suite reports the training time of all its sessions, not only of the last one
     summary = {"train_seconds": earlier + train_seconds, "train_seconds_this_call": train_seconds,
-               "total_seconds": time.perf_counter() - start,
+               "total_seconds": time.perf_counter() - start, "reference_rows_seconds": reference["seconds"],
                "experiments": timings, "rows": rows, "baselines": baselines, "bounds": bounds}
     (out_dir / "timings.json").write_text(json.dumps(summary, indent=2, default=str))
     return summary
+
+
+def _reference_rows(suite, configs) -> tuple[list, list]:
+    """The constant-controller rows and the time-optimal bounds of the suite's system."""
+    from safe_rl.bounds import shooting_bound, time_optimal_bounds
+    from safe_rl.evaluation import rollout_constant
+    from safe_rl.systems.pendulum import Pendulum
+
+    system = configs[0].system
+    sys_ = make_system(system, **configs[0].system_params)
+    unit = sys_.param_unit
+    baselines = []
+    for frac in suite.baselines:
+        s = rollout_constant(system, frac * unit)
+        baselines.append((f"constant w = {frac:g}·u_max", s.end_time))
+    rows_bound = time_optimal_bounds(sys_)
+    if isinstance(sys_, Pendulum):  # no closed form: the shooting solve, seeded by the fastest baseline
+        rows_bound.append(shooting_bound(sys_, max(suite.baselines) * unit))
+    return baselines, [(f"{b.label} ({b.kind})", b.end_time) for b in rows_bound]
 
 
 def _earlier_train_seconds(out_dir: Path) -> float:

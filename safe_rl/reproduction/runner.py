@@ -5,11 +5,13 @@ from __future__ import annotations
 import logging
 import multiprocessing as mp
 import os
+import threading
 import time
 from pathlib import Path
+from typing import Callable
 
-from safe_rl.training.config import ExperimentConfig
 from safe_rl.reproduction.schedule import plan
+from safe_rl.training.config import ExperimentConfig
 from safe_rl.training.lane_groups import group_name, merged_config
 from safe_rl.training.records import TrialRecords
 
@@ -74,8 +76,26 @@ class _BarCallback:
         self.bar.close()
 
 
+def _exit_with_parent(poll_seconds: float = 1.0) -> None:
+    """End this worker when the process that started it dies (e.g. ``kill -9`` of the suite).
+
+    Otherwise an orphaned worker would go on training and writing checkpoints while a
+    ``--resume`` of the suite starts new workers on the same files.
+    """
+    parent = os.getppid()
+
+    def watch() -> None:
+        while True:
+            time.sleep(poll_seconds)
+            if os.getppid() != parent:
+                os._exit(1)
+
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
+
+
 def _worker(args) -> list[dict]:
     groups, out_dir, resume, device, progress, position = args
+    _exit_with_parent()
     cores = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
     if len(cores) > 1:  # one core per worker: no migrations, each keeps its caches warm
         os.sched_setaffinity(0, {cores[position % len(cores)]})
@@ -88,13 +108,15 @@ def _worker(args) -> list[dict]:
 
 def run_suite(configs: list[ExperimentConfig], out_dir: str | Path, *, resume: bool = False,
               workers: int | None = None, device: str = "cpu", progress: bool = True,
-              share_lanes: bool = True) -> list[dict]:
+              share_lanes: bool = True, while_waiting: Callable[[], object] | None = None) -> list[dict]:
     """Run every experiment over ``workers`` processes (one thread each); returns timings.
 
     The schedule (:func:`safe_rl.reproduction.schedule.plan`) chooses which experiments train
     as blocks of lanes of one env (:func:`~safe_rl.training.train_lanes`: the same records as
     alone) and which worker runs which group, for the smallest predicted wall time;
-    ``share_lanes=False`` runs every experiment in its own env.
+    ``share_lanes=False`` runs every experiment in its own env. ``while_waiting`` is called
+    once in this process as soon as the first worker is done and others still run (a core is
+    free then); with one worker it is not called.
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -108,7 +130,11 @@ def run_suite(configs: list[ExperimentConfig], out_dir: str | Path, *, resume: b
     else:
         ctx = mp.get_context("spawn")
         with ctx.Pool(len(jobs)) as pool:
-            per_job = pool.map(_worker, jobs, chunksize=1)
+            per_job = []
+            for result in pool.imap_unordered(_worker, jobs, chunksize=1):
+                per_job.append(result)
+                if while_waiting is not None and len(per_job) == 1 < len(jobs):
+                    while_waiting()
     timings = [t for job in per_job for t in job]
     timings.sort(key=lambda t: [c.name for c in configs].index(t["name"]))
     log.info("suite finished in %.1f s", time.perf_counter() - start)
