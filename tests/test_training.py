@@ -174,13 +174,14 @@ def test_kill_9_then_resume_gives_the_uninterrupted_result(tmp_path):
 _ORPHAN_SCRIPT = """
 import multiprocessing as mp, sys, time
 
-def child():
+def child(parent):
     from safe_rl.reproduction.runner import _exit_with_parent
-    _exit_with_parent(0.1)
+    _exit_with_parent(parent, poll_seconds=0.1)
     time.sleep(120)
 
 if __name__ == "__main__":
-    p = mp.get_context("spawn").Process(target=child)
+    import os
+    p = mp.get_context("spawn").Process(target=child, args=(os.getpid(),))
     p.start()
     print(p.pid, flush=True)
     time.sleep(120)
@@ -193,11 +194,11 @@ def test_suite_workers_exit_when_the_suite_is_killed(tmp_path):
     script.write_text(_ORPHAN_SCRIPT)
     parent = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True, cwd=tmp_path)
     child_pid = int(parent.stdout.readline())
-    time.sleep(4.0)  # the child has imported safe_rl and started its watch
+    time.sleep(2.0)
     assert _running(child_pid)  # alive while its parent lives
-    parent.send_signal(signal.SIGKILL)
+    parent.send_signal(signal.SIGKILL)  # perhaps before the child got to start its watch: still caught
     parent.wait()
-    deadline = time.time() + 20
+    deadline = time.time() + 90  # (the child may still be importing torch on a busy machine)
     while time.time() < deadline:
         if not _running(child_pid):
             return

@@ -76,26 +76,28 @@ class _BarCallback:
         self.bar.close()
 
 
-def _exit_with_parent(poll_seconds: float = 1.0) -> None:
-    """End this worker when the process that started it dies (e.g. ``kill -9`` of the suite).
+def _exit_with_parent(parent: int | None = None, poll_seconds: float = 1.0) -> None:
+    """End this worker when the process that started it (pid ``parent``) dies, e.g. on
+    ``kill -9`` of the suite; given the pid, a parent that died before this call counts too.
 
     Otherwise an orphaned worker would go on training and writing checkpoints while a
     ``--resume`` of the suite starts new workers on the same files.
     """
-    parent = os.getppid()
+    parent = os.getppid() if parent is None else parent
 
     def watch() -> None:
         while True:
-            time.sleep(poll_seconds)
             if os.getppid() != parent:
                 os._exit(1)
+            time.sleep(poll_seconds)
 
     threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
 
 
 def _worker(args) -> list[dict]:
-    groups, out_dir, resume, device, progress, position = args
-    _exit_with_parent()
+    groups, out_dir, resume, device, progress, position, parent = args
+    if parent != os.getpid():  # a pool process (a single job runs in the suite's own process)
+        _exit_with_parent(parent)
     cores = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
     if len(cores) > 1:  # one core per worker: no migrations, each keeps its caches warm
         os.sched_setaffinity(0, {cores[position % len(cores)]})
@@ -123,7 +125,7 @@ def run_suite(configs: list[ExperimentConfig], out_dir: str | Path, *, resume: b
     schedule = plan(configs, workers or max(1, os.cpu_count() or 1), share_lanes=share_lanes)
     for i, groups in enumerate(schedule):
         log.info("worker %d: %s", i, " then ".join(group_name(g) for g in groups))
-    jobs = [(groups, out_dir, resume, device, progress, i) for i, groups in enumerate(schedule)]
+    jobs = [(groups, out_dir, resume, device, progress, i, os.getpid()) for i, groups in enumerate(schedule)]
     start = time.perf_counter()
     if len(jobs) == 1:
         per_job = [_worker(j) for j in jobs]
