@@ -141,3 +141,17 @@ def test_bad_inputs_are_refused():
     # like substeps and chunk, the flag only concerns rk4: dopri5 ignores it
     p_dopri = Integrator(p.closed_loop, p.goal_event, 0.25, IntegratorConfig(native=True), native=p.native_system())
     assert p_dopri.native is None
+
+
+def test_an_unwritable_cache_folder_falls_back_to_a_temporary_one(monkeypatch, tmp_path):
+    blocked = tmp_path / "file"
+    blocked.write_text("not a folder")
+    monkeypatch.setenv("SAFE_RL_NATIVE_CACHE", str(blocked / "cache"))  # mkdir fails: a file is in the way
+    native_mod.build.cache_clear()
+    try:
+        p = Pendulum()
+        step = NativeRK4(p.native_system(), 0.25, 40)
+        w = torch.full((2, 1), 0.225, dtype=torch.float64)
+        assert step(p.start_state(2), p.prepare_param(w)).x.shape == (2, 2)
+    finally:
+        native_mod.build.cache_clear()

@@ -10,7 +10,8 @@ system's C compiler (well under a second) into a cache folder and called through
 :mod:`safe_rl.integration.events` (tested to agree to rounding).
 
 The cache folder is ``$SAFE_RL_NATIVE_CACHE``, else ``$XDG_CACHE_HOME/safe_rl/native``, else
-``~/.cache/safe_rl/native``; a library is named by the hash of its source and flags, written
+``~/.cache/safe_rl/native`` (a folder under the system's temporary one if that cannot be
+created); a library is named by the hash of its source and flags, written
 to a temporary name and renamed, so concurrent workers never see a half-written file.
 """
 
@@ -74,9 +75,13 @@ def build(source: str) -> ctypes.CDLL:
     cc = _compiler()
     digest = hashlib.sha256("\0".join((cc, *CFLAGS, source)).encode()).hexdigest()[:20]
     folder = cache_dir()
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError:  # e.g. a read-only home: build under the system's temporary folder instead
+        folder = Path(tempfile.gettempdir()) / f"safe_rl_native_{os.getuid() if hasattr(os, 'getuid') else 0}"
+        folder.mkdir(parents=True, exist_ok=True)
     lib = folder / f"rk4_{digest}.so"
     if not lib.is_file():
-        folder.mkdir(parents=True, exist_ok=True)
         with tempfile.TemporaryDirectory(dir=folder) as tmp:
             src = Path(tmp) / "kernel.c"
             src.write_text(source)
