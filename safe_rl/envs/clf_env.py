@@ -127,12 +127,11 @@ class CLFEnv(EnvBase):
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         """Start state for the lanes in ``_reset`` (all lanes without it); keep the others."""
         mask = None if tensordict is None else tensordict.get("_reset", None)
-        kept = None
-        if mask is not None and "observation" in tensordict.keys():
-            kept = (tensordict.get("observation"), tensordict.get("time"))
+        if mask is None or "observation" not in tensordict.keys():
+            out = self.reset_tensors()
         else:
-            mask = None
-        return TensorDict(self.reset_tensors(mask, kept), batch_size=self.batch_size, device=self.device)
+            out = self.reset_tensors(mask, (tensordict.get("observation"), tensordict.get("time")))
+        return TensorDict(out, batch_size=self.batch_size, device=self.device)
 
     def reset_tensors(self, mask: torch.Tensor | None = None,
                       kept: tuple[torch.Tensor, torch.Tensor] | None = None) -> dict[str, torch.Tensor]:

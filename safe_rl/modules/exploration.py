@@ -84,16 +84,11 @@ class LaneGenerators:
 Generator = torch.Generator | LaneGenerators
 
 
-def _rand(generator: Generator | None, shape, like: torch.Tensor) -> torch.Tensor:
+def _draw(fn, generator: Generator | None, shape, like: torch.Tensor) -> torch.Tensor:
+    """``fn`` (``torch.rand`` or ``torch.randn``) from a generator or block by block."""
     if isinstance(generator, LaneGenerators):
-        return generator.rand(shape, dtype=like.dtype, device=like.device)
-    return torch.rand(shape, generator=generator, dtype=like.dtype, device=like.device)
-
-
-def _randn(generator: Generator | None, shape, like: torch.Tensor) -> torch.Tensor:
-    if isinstance(generator, LaneGenerators):
-        return generator.randn(shape, dtype=like.dtype, device=like.device)
-    return torch.randn(shape, generator=generator, dtype=like.dtype, device=like.device)
+        return generator._draw(fn, shape, like.dtype, like.device)
+    return fn(shape, generator=generator, dtype=like.dtype, device=like.device)
 
 
 class GaussianNoise(TensorDictModuleBase):
@@ -122,7 +117,7 @@ class GaussianNoise(TensorDictModuleBase):
 
     def sample(self, loc: torch.Tensor, sigma: torch.Tensor) -> torch.Tensor:
         """``loc + σ·ξ`` on plain tensors (what :meth:`forward` writes; same draws)."""
-        xi = _randn(self.generator, loc.shape, loc)
+        xi = _draw(torch.randn, self.generator, loc.shape, loc)
         return loc + sigma * xi
 
 
@@ -162,12 +157,12 @@ class EpsilonGreedy(TensorDictModuleBase):
         """The chosen index per lane from values ``q`` ``(N, K)`` and ``ε`` ``(N, 1)`` (same draws
         as :meth:`forward`)."""
         eps = epsilon.reshape(q.shape[:-1])
-        u = _rand(self.generator, q.shape, q)
+        u = _draw(torch.rand, self.generator, q.shape, q)
         ties = q == q.max(-1, keepdim=True).values
         if self.tie_break == "random":
             greedy = torch.where(ties, u, -1.0).argmax(-1)  # a uniformly random maximiser
         else:
             greedy = ties.to(torch.int8).argmax(-1)  # the first maximiser
-        explore = _rand(self.generator, eps.shape, q) < eps
+        explore = _draw(torch.rand, self.generator, eps.shape, q) < eps
         random_index = (u[..., 0] * q.shape[-1]).long().clamp_max(q.shape[-1] - 1)
         return torch.where(explore, random_index, greedy)

@@ -68,7 +68,7 @@ class CACLALoss(TD0Loss):
         self.actor_network = actor_network
         self.value_network = value_network
         critic, actor = rbf_of(value_network), rbf_of(actor_network)
-        # decided once, not per step
+        # actor and critic on the same grid share φ(s) in sgd_step (decided once, not per step)
         self._shared_features = critic is not None and actor is not None and _same_grid(actor, critic)
 
     @property

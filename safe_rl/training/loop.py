@@ -24,9 +24,9 @@ from tensordict import TensorDict
 
 from safe_rl.envs.factory import make_env
 from safe_rl.envs.lean_step import LeanStep
+from safe_rl.modules.exploration import LaneGenerators
 from safe_rl.training.agents import Agent, build_agent
 from safe_rl.training.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
-from safe_rl.modules.exploration import LaneGenerators
 from safe_rl.training.config import ExperimentConfig
 from safe_rl.training.lane_groups import lane_slices, merged_config
 from safe_rl.training.records import TrialRecords
