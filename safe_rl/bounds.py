@@ -1,15 +1,24 @@
 """The price of safety: how fast any controller could be, against the safe families.
 
-Three numbers per system, from the start state to the goal:
+From the start state to the goal, per system (:func:`price_of_safety`, ``safe-rl bound``):
 
-* **time-optimal** under the torque bound alone (no CLF): exact for the double integrator
-  (bang-bang with one switch; the closed form to the origin, and the same structure solved
-  exactly for the goal ball); for the pendulum a bracket: a rigorous lower bound (energy
-  argument, :func:`pendulum_energy_lower_bound`) and the time a multiple-shooting solve
-  achieves (:mod:`safe_rl.time_optimal`, an upper bound on the optimum);
-* the **best constant parameter** of the system's base-controller family (a batched scan of
-  ``w`` through the constrained env, then a bounded refinement);
-* the learners' trial-``N`` end-times come from training records (``safe-rl train``).
+* **time-optimal** under the torque bound alone (no CLF), to the *global* optimum: the scan of
+  Pontryagin extremals in :mod:`safe_rl.extremals` (every extremal from the start is fixed by
+  one costate direction; for a two-dimensional state a dense fan of them covers every
+  candidate), cross-checked by a multi-start multiple-shooting solve
+  (:mod:`safe_rl.time_optimal`, seeded by the fastest extremals and by the safe controller);
+  for the double integrator also the closed form; for the pendulum also a rigorous energy
+  lower bound (:func:`pendulum_energy_lower_bound`);
+* the same with the torque held for each **decision interval** (the agent decides at 4 Hz):
+  :func:`safe_rl.time_optimal.zero_order_hold_solve`;
+* the **best policy of the safe family**: state-dependent ``w`` per decision, by rollout
+  (:mod:`safe_rl.safe_family`), the ceiling for every learner;
+* the **best constant parameter** of the family (a batched scan of ``w``, then refinement);
+* the learners' last-trial end-times from training records (``safe-rl bound --records``).
+
+The expensive rows are cached as JSON under ``~/.cache/safe_rl/bounds``
+(:mod:`safe_rl.result_cache`; ``$SAFE_RL_CACHE`` moves it), keyed by the system, its
+parameters, the settings and the source of the code that computes them.
 
 Example:
     >>> from safe_rl.bounds import double_integrator_time_optimal
@@ -41,8 +50,11 @@ class Bound:
 
     label: str
     end_time: float  # seconds
-    kind: str  # "exact", "lower bound", "achieved"
+    kind: str  # "exact", "global optimum", "lower bound", "achieved", "failed"
     detail: str = ""
+    #: what the row is, for programs: time_optimal, time_optimal_cross_check, time_optimal_closed_form,
+    #: energy_lower_bound, zero_order_hold, safe_family, best_constant, learner
+    key: str = ""
 
 
 # ---- double integrator: bang-bang with one switch, exactly ----------------------------------------
@@ -158,43 +170,13 @@ def time_optimal_bounds(system: ControlAffineSystem) -> list[Bound]:
     """The torque-bound-only rows this package knows how to compute for ``system``."""
     if isinstance(system, DoubleIntegrator):
         b = double_integrator_time_optimal(system)
-        return [Bound("time-optimal, |u| ≤ u_max only (to the goal ball)", b["to_goal"], "exact",
-                      "bang-bang, one switch"),
+        return [Bound("time-optimal, |u| ≤ u_max only (to the goal ball, closed form)", b["to_goal"], "exact",
+                      "bang-bang, one switch", "time_optimal_closed_form"),
                 Bound("time-optimal, |u| ≤ u_max only (to the origin, closed form)", b["to_origin"], "exact",
-                      "(v + 2·√(u·p + v²/2)) / u")]
+                      "(v + 2·√(u·p + v²/2)) / u", "time_optimal_to_origin")]
     if isinstance(system, Pendulum):
-        return [Bound("any controller, |u| ≤ u_max only", pendulum_energy_lower_bound(system), "lower bound",
-                      "energy: d√M/dt ≤ u_max/√2")]
+        return [Bound("any controller, |u| ≤ u_max only, energy bound", pendulum_energy_lower_bound(system),
+                      "lower bound", "energy: d√M/dt ≤ u_max/√2", "energy_lower_bound")]
     return []
 
 
-def shooting_bound(system: ControlAffineSystem, w: float, intervals: int | None = None) -> Bound:
-    """The multiple-shooting row (:mod:`safe_rl.time_optimal`), seeded by the safe controller ``κ(·, w)``."""
-    from safe_rl.time_optimal import minimum_time_solve
-
-    r = minimum_time_solve(system, w, intervals=intervals, max_iterations=500)
-    detail = (f"multiple shooting, {r.intervals} torque intervals, seeded by w = {w:.4g}; local optimum"
-              if r.converged else f"multiple shooting did not converge ({r.message})")
-    return Bound("time-optimal, |u| ≤ u_max only, multiple shooting", r.end_time,
-                 "achieved" if r.converged else "failed", detail)
-
-
-def price_of_safety(system_name: str, *, grid: int = 16, integrator: IntegratorConfig | None = None,
-                    device: str = "cpu", shooting: bool | None = None, intervals: int | None = None,
-                    **system_kwargs) -> list[Bound]:
-    """The table ``safe-rl bound`` prints: time-optimal rows, then the best constant parameter.
-
-    ``shooting`` adds the multiple-shooting solve of the torque-bound-only problem, seeded by the
-    best constant parameter (default: for the pendulum, whose optimum has no closed form), on
-    ``intervals`` torque intervals (default: one per decision of the seeding trial).
-    """
-    from safe_rl.systems.registry import make_system
-
-    sys_ = make_system(system_name, **system_kwargs)
-    rows = time_optimal_bounds(sys_)
-    w, t = best_constant_parameter(system_name, grid=grid, integrator=integrator, device=device, **system_kwargs)
-    if shooting if shooting is not None else isinstance(sys_, Pendulum):
-        rows.append(shooting_bound(sys_, w, intervals))
-    rows.append(Bound(f"best constant parameter of the safe family (w = {w:.4g})", t,
-                      "achieved", f"grid of {grid} over [{sys_.param_low:.4g}, {sys_.param_high:.4g}], refined"))
-    return rows

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 
 
@@ -77,35 +78,56 @@ def _reproduce(args: argparse.Namespace) -> int:
     return 0
 
 
+def _finite_or_none(x: float) -> float | None:
+    """Standard JSON has no NaN or inf: they become null."""
+    return x if math.isfinite(x) else None
+
+
 def _bound(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     import numpy as np
 
-    from safe_rl.bounds import Bound, price_of_safety
+    from safe_rl.bounds import Bound
+    from safe_rl.price_of_safety import price_of_safety
+    from safe_rl.result_cache import ResultCache
 
-    if args.intervals is not None and args.intervals < 1:
-        raise ValueError(f"--intervals must be >= 1, got {args.intervals}")
-    rows = price_of_safety(args.system, grid=args.grid, shooting=args.shooting, intervals=args.intervals)
-    for path in args.records:
+    for name in ("intervals", "directions", "family_values"):
+        value = getattr(args, name)
+        if value is not None and value < 1:
+            raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {value}")
+    if not 2 <= args.grid <= 10_000:
+        raise ValueError(f"--grid must lie in [2, 10000], got {args.grid}")
+    learners = []
+    for path in args.records:  # read first: a bad file fails before minutes of computing
         path = Path(path)
         if not path.is_file():
             raise ValueError(f"--records: no such file {path}")
         try:
             with np.load(path, allow_pickle=False) as data:
                 end = np.asarray(data["end_time"], dtype=np.float64)
+            if end.ndim != 2 or end.shape[1] < 1:
+                raise ValueError(f"end_time has shape {end.shape}, expected (runs, trials)")
         except (OSError, KeyError, ValueError) as err:
             raise ValueError(f"--records: {path} is not a records file of safe-rl train ({err})") from None
         last = end[:, -1]
-        rows.append(Bound(f"learner {path.parent.name}, trial {end.shape[1]} (mean of {end.shape[0]} runs)",
-                          float(np.nanmean(last)), "achieved", f"std {np.nanstd(last):.3f} s"))
+        learners.append(Bound(f"learner {path.parent.name}, trial {end.shape[1]} (mean of {end.shape[0]} runs)",
+                              float(np.nanmean(last)), "achieved", f"std {np.nanstd(last):.3f} s", "learner"))
+
+    def progress(msg: str) -> None:
+        print(f"safe-rl bound: {msg} ...", file=sys.stderr, flush=True)
+
+    rows = price_of_safety(args.system, grid=args.grid, shooting=args.shooting, intervals=args.intervals,
+                           directions=args.directions, family_values=args.family_values, cache=not args.no_cache,
+                           progress=None if args.quiet else progress) + learners
     if args.json:
-        print(json.dumps([r.__dict__ for r in rows]))
+        print(json.dumps({"system": args.system, "cache": str(ResultCache("bounds").folder),
+                          "rows": [{**r.__dict__, "end_time": _finite_or_none(r.end_time)} for r in rows]}))
         return 0
     print(f"price of safety, {args.system}: end-time from the start state to the goal")
     width = max(len(r.label) for r in rows)
     for r in rows:
-        print(f"  {r.label:<{width}}  {r.end_time:9.4f} s  {r.kind:<11}  {r.detail}")
+        print(f"  {r.label:<{width}}  {r.end_time:9.4f} s  {r.kind:<14}  {r.detail}")
     return 0
 
 
@@ -178,10 +200,18 @@ def build_parser() -> argparse.ArgumentParser:
     bd.add_argument("--records", nargs="*", default=[], metavar="NPZ",
                     help="records.npz files of safe-rl train: add each learner's last-trial end-time")
     bd.add_argument("--shooting", action=argparse.BooleanOptionalAction, default=None,
-                    help="solve the torque-bound-only problem by multiple shooting (default: pendulum only)")
+                    help="cross-check the extremal scan by multiple shooting and solve the held-torque optimum "
+                         "(default: for two-dimensional states)")
     bd.add_argument("--intervals", type=int, default=None,
-                    help="torque intervals of the shooting solve (default: one per decision of the safe trial)")
-    bd.add_argument("--json", action="store_true", help="print the rows as JSON")
+                    help="torque intervals of the shooting cross-check (default: at least 100)")
+    bd.add_argument("--directions", type=int, default=None,
+                    help="costate directions of the extremal scan (default: 20000 in 2-D, else 4096)")
+    bd.add_argument("--family-values", type=int, default=17,
+                    help="candidate parameters per decision of the safe-family rollout")
+    bd.add_argument("--no-cache", action="store_true",
+                    help="recompute every row (cached under ~/.cache/safe_rl/bounds, or $SAFE_RL_CACHE/bounds)")
+    bd.add_argument("--quiet", action="store_true", help="no progress messages on stderr")
+    bd.add_argument("--json", action="store_true", help="print one JSON object: the system, the cache folder, the rows")
     bd.set_defaults(func=_bound)
 
     pl = sub.add_parser("plot", help="learning curve (min/mean/max end-time per trial) of a records file")

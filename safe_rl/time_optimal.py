@@ -81,21 +81,36 @@ def safe_seed(system: ControlAffineSystem, w: float, *, integrator: IntegratorCo
 
 
 class _Transcription:
-    """Variables ``z = (T, u_0…u_{N−1}, x_1…x_N)``; continuity by RK4 substeps, batched over intervals."""
+    """Variables ``z = (τ, u_0…u_{N−1}, x_1…x_N)``; continuity by RK4 substeps, batched over intervals.
 
-    def __init__(self, system: ControlAffineSystem, x0: np.ndarray, intervals: int, substeps: int) -> None:
-        self.system, self.x0, self.n, self.substeps = system, x0, intervals, substeps
+    With ``hold=None`` the ``N`` intervals share the free total time ``τ = T`` equally; with a
+    fixed ``hold`` (the agent's decision interval, a zero-order hold) the first ``N − 1`` last
+    ``hold`` each and ``τ ∈ (0, hold]`` is the length of the last, so ``T = (N − 1)·hold + τ``.
+    """
+
+    def __init__(self, system: ControlAffineSystem, x0: np.ndarray, intervals: int, substeps: int,
+                 hold: float | None = None) -> None:
+        self.system, self.x0, self.n, self.substeps, self.hold = system, x0, intervals, substeps, hold
         self.dim = system.state_dim
 
     def split(self, z: np.ndarray):
         n, d = self.n, self.dim
         return z[0], z[1:1 + n], z[1 + n:].reshape(n, d)
 
-    def flow(self, x: np.ndarray, u: np.ndarray, h: float) -> np.ndarray:
-        """RK4 over one interval of length ``h`` for every interval at once."""
+    def durations(self, tau: float) -> np.ndarray:
+        """The length of every interval, ``(N,)``."""
+        if self.hold is None:
+            return np.full(self.n, tau / self.n)
+        return np.append(np.full(self.n - 1, self.hold), tau)
+
+    def total_time(self, tau: float) -> float:
+        return float(tau) if self.hold is None else (self.n - 1) * self.hold + float(tau)
+
+    def flow(self, x: np.ndarray, u: np.ndarray, h: np.ndarray) -> np.ndarray:
+        """RK4 over every interval at once, interval ``k`` of length ``h[k]``."""
         sys_ = self.system
         xt, ut = torch.from_numpy(x), torch.from_numpy(u).unsqueeze(-1)
-        step = h / self.substeps
+        step = torch.from_numpy(h / self.substeps).unsqueeze(-1)
         for _ in range(self.substeps):
             k1 = sys_.dynamics(xt, ut)
             k2 = sys_.dynamics(xt + 0.5 * step * k1, ut)
@@ -105,9 +120,9 @@ class _Transcription:
         return xt.numpy()
 
     def continuity(self, z: np.ndarray) -> np.ndarray:
-        t, u, xs = self.split(z)
+        tau, u, xs = self.split(z)
         starts = np.vstack((self.x0[None], xs[:-1]))
-        return (self.flow(starts, u, t / self.n) - xs).reshape(-1)
+        return (self.flow(starts, u, self.durations(tau)) - xs).reshape(-1)
 
     def terminal(self, z: np.ndarray) -> float:
         x_end = torch.from_numpy(self.split(z)[2][-1:].copy())
@@ -147,31 +162,98 @@ def _resample(nodes: np.ndarray, torques: np.ndarray, intervals: int) -> tuple[n
     return x, u
 
 
-def minimum_time_solve(system: ControlAffineSystem, w: float, *, substeps: int = 4, max_iterations: int = 300,
-                       intervals: int | None = None, integrator: IntegratorConfig | None = None) -> MinimumTimeResult:
-    """Minimise the time to the goal under the torque bound alone, seeded by the safe controller ``κ(·, w)``.
+def bang_bang_seed(system: ControlAffineSystem, switch_times: list[float], torques: list[float], duration: float,
+                   intervals: int) -> tuple[np.ndarray, np.ndarray, float]:
+    """``(nodes, torques, duration)`` of a bang-bang control on ``intervals`` equal intervals.
 
-    ``intervals``: how many torque intervals (default: one per decision of the safe trial).
+    The arcs are integrated by ``solve_ivp`` and sampled at the interval edges (angles
+    unwrapped); each interval's torque is the time average of the arcs inside it.
+    """
+    edges = np.linspace(0.0, duration, intervals + 1)
+    arcs = np.array([0.0, *switch_times, math.inf])
+    u_arc = np.asarray(torques, dtype=np.float64)
+    averaged = np.array([sum(u * max(0.0, min(b, arcs[k + 1]) - max(a, arcs[k])) for k, u in enumerate(u_arc))
+                         / (b - a) for a, b in zip(edges[:-1], edges[1:])])
+    x = system.start_state(1, dtype=torch.float64)[0].numpy()
+    nodes = [x]
+    for a, b in zip(edges[:-1], edges[1:]):
+        for k, u in enumerate(u_arc):  # the arcs inside [a, b], one by one
+            lo, hi = max(a, arcs[k]), min(b, arcs[k + 1])
+            if hi <= lo:
+                continue
+            u_t = torch.tensor([[u]], dtype=torch.float64)
+            sol = solve_ivp(lambda _t, y, u_t=u_t: system.dynamics(torch.from_numpy(y).unsqueeze(0), u_t)[0].numpy(),
+                            (lo, hi), x, method="DOP853", rtol=1e-10, atol=1e-12)
+            x = sol.y[:, -1]
+        nodes.append(x)
+    return _unwrap(np.array(nodes), system.periods), averaged, float(duration)
+
+
+def minimum_time_solve(system: ControlAffineSystem, w: float | None = None, *,
+                       seed: tuple[np.ndarray, np.ndarray, float] | None = None, substeps: int = 4,
+                       max_iterations: int = 300, intervals: int | None = None,
+                       integrator: IntegratorConfig | None = None) -> MinimumTimeResult:
+    """Minimise the time to the goal under the torque bound alone.
+
+    The first guess is either the safe controller ``κ(·, w)``'s own trial or ``seed =
+    (nodes, torques, duration)`` (e.g. :func:`bang_bang_seed` of an extremal).
+    ``intervals``: how many torque intervals (default: one per decision of the safe trial, or
+    the seed's own count).
     """
     if system.control_dim != 1:
         raise ValueError(f"minimum_time_solve handles one control input, got {system.control_dim}")
-    nodes, torques, seed_time = safe_seed(system, w, integrator=integrator)
+    if (w is None) == (seed is None):
+        raise ValueError("give the safe controller's parameter w or a seed, not both")
+    nodes, torques, seed_time = safe_seed(system, w, integrator=integrator) if seed is None else seed
     if intervals is not None:
         if intervals < 1:
             raise ValueError(f"intervals must be >= 1, got {intervals!r}")
         nodes, torques = _resample(nodes, torques, intervals)
+    return _solve(system, nodes, torques, seed_time, substeps=substeps, max_iterations=max_iterations)
+
+
+def _solve(system: ControlAffineSystem, nodes: np.ndarray, torques: np.ndarray, seed_time: float, *,
+           substeps: int, max_iterations: int, hold: float | None = None) -> MinimumTimeResult:
+    """SLSQP on the transcription from the guess ``(nodes, torques, seed_time)``; replayed by scipy."""
     n = len(torques)
     low = float(system.control_low.reshape(-1)[0])
     high = float(system.control_high.reshape(-1)[0])
-    tr = _Transcription(system, nodes[0], n, substeps)
-    z0 = np.concatenate(([seed_time], np.clip(torques, low, high), nodes[1:].reshape(-1)))
-    bounds = [(1e-3 * seed_time, 2 * seed_time)] + [(low, high)] * n + [(None, None)] * (n * tr.dim)
+    tr = _Transcription(system, nodes[0], n, substeps, hold)
+    if hold is None:
+        tau0, tau_bounds = seed_time, (1e-3 * seed_time, 2 * seed_time)
+    else:
+        tau0, tau_bounds = min(max(seed_time - (n - 1) * hold, 1e-3 * hold), hold), (1e-6 * hold, hold)
+    z0 = np.concatenate(([tau0], np.clip(torques, low, high), nodes[1:].reshape(-1)))
+    bounds = [tau_bounds] + [(low, high)] * n + [(None, None)] * (n * tr.dim)
     res = minimize(lambda z: float(z[0]), z0, jac=lambda z: np.eye(len(z))[0], method="SLSQP", bounds=bounds,
                    constraints=[{"type": "eq", "fun": tr.continuity}, {"type": "ineq", "fun": tr.terminal}],
                    options={"maxiter": max_iterations, "ftol": 1e-10})
-    t_opt, u_opt, _ = tr.split(res.x)
+    tau, u_opt, _ = tr.split(res.x)
     u_opt = np.clip(u_opt, low, high)
-    entry = replay_entry_time(system, u_opt, float(t_opt) * (1 + 1e-6))
-    return MinimumTimeResult(end_time=entry, transcribed_time=float(t_opt), torques=u_opt.tolist(),
+    t_opt = tr.total_time(tau)
+    # equal intervals of the solve's length (the hold's last torque simply goes on past τ)
+    entry = replay_entry_time(system, u_opt, (float(tau) * (1 + 1e-6)) if hold is None else n * hold)
+    return MinimumTimeResult(end_time=entry, transcribed_time=t_opt, torques=u_opt.tolist(),
                              converged=bool(res.success and math.isfinite(entry)), message=str(res.message),
                              seed_time=seed_time, intervals=n)
+
+
+def zero_order_hold_solve(system: ControlAffineSystem, switch_times: list[float], torques: list[float],
+                          continuous_time: float, *, hold: float | None = None, substeps: int = 8,
+                          max_iterations: int = 500, tries: int = 4) -> MinimumTimeResult:
+    """The fastest piecewise-constant torque held for ``hold`` seconds per decision (default: the
+    system's decision interval), seeded by the continuous-time optimum's bang-bang arcs.
+
+    The hold can only be slower than the continuous optimum, so the count of decisions starts
+    at ``⌊continuous_time / hold⌋ + 1`` and grows until a solve converges (``tries`` counts).
+    """
+    hold = float(system.decision_interval if hold is None else hold)
+    first = int(math.floor(continuous_time / hold)) + 1
+    result = None
+    for k in range(first, first + tries):
+        nodes, u, _ = bang_bang_seed(system, switch_times, torques, k * hold, k)
+        result = _solve(system, nodes, u, continuous_time, substeps=substeps, max_iterations=max_iterations,
+                        hold=hold)
+        if result.converged:
+            return result
+    return result

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import math
 
 import numpy as np
@@ -54,21 +53,20 @@ def test_constant_parameters_as_lanes_match_single_rollouts():
     assert 0.25 < w < 0.4 and t < min(batched) + 0.01  # an 8-point scan lands within 10 ms of w = 0.31
 
 
-def test_bound_cli(capsys, tmp_path):
-    assert main(["bound", "--system", "double_integrator", "--grid", "6", "--shooting", "--json"]) == 0
-    rows = json.loads(capsys.readouterr().out)
-    assert [r["kind"] for r in rows] == ["exact", "exact", "achieved", "achieved"]
-    assert rows[1]["end_time"] == 2.0
-    assert "multiple shooting" in rows[2]["detail"] and abs(rows[2]["end_time"] - rows[0]["end_time"]) < 5e-3
-    # learner rows from a records file; a foreign file is a clear error
+def test_bound_cli_learner_rows_and_bad_records(capsys, tmp_path):
+    cheap = ["bound", "--system", "double_integrator", "--grid", "6", "--directions", "360", "--family-values", "3",
+             "--no-shooting", "--quiet"]
+    # learner rows from a records file; a foreign file is a clear error, before any computing
     np.savez(tmp_path / "records.npz", end_time=np.array([[5.0, 3.0], [5.0, 2.5]]))
-    assert main(["bound", "--system", "double_integrator", "--grid", "6", "--records",
-                 str(tmp_path / "records.npz")]) == 0
+    assert main(cheap + ["--records", str(tmp_path / "records.npz")]) == 0
     out = capsys.readouterr().out
     assert "trial 2 (mean of 2 runs)" in out and "2.7500 s" in out
     (tmp_path / "junk.npz").write_bytes(b"not a zip")
-    assert main(["bound", "--system", "double_integrator", "--grid", "6", "--records", str(tmp_path / "junk.npz")]) == 2
+    assert main(cheap + ["--records", str(tmp_path / "junk.npz")]) == 2
     assert "not a records file" in capsys.readouterr().err
+    np.savez(tmp_path / "flat.npz", end_time=np.array([5.0, 3.0]))
+    assert main(cheap + ["--records", str(tmp_path / "flat.npz")]) == 2
+    assert "expected (runs, trials)" in capsys.readouterr().err
 
 
 def test_multiple_shooting_finds_the_double_integrator_optimum():

@@ -33,7 +33,7 @@ def reproduce(suite_path: str | Path, out_dir: str | Path, *, quick: bool = Fals
 
     def reference_rows() -> None:
         t0 = time.perf_counter()
-        reference["baselines"], reference["bounds"] = _reference_rows(suite, configs)
+        reference["baselines"], reference["bounds"] = _reference_rows(suite, configs, quick)
         reference["seconds"] = time.perf_counter() - t0
 
     # computed while the last worker finishes (a core is free then), or after the suite
@@ -56,11 +56,14 @@ def reproduce(suite_path: str | Path, out_dir: str | Path, *, quick: bool = Fals
     return summary
 
 
-def _reference_rows(suite, configs) -> tuple[list, list]:
-    """The constant-controller rows and the time-optimal bounds of the suite's system."""
-    from safe_rl.bounds import shooting_bound, time_optimal_bounds
+def _reference_rows(suite, configs, quick: bool = False) -> tuple[list, list]:
+    """The constant-controller rows and the price-of-safety rows of the suite's system.
+
+    ``quick`` computes the time-optimal row from a coarser fan of extremals, without the
+    shooting cross-check, and a cheaper rollout (figures for a smoke run, not for citing).
+    """
     from safe_rl.evaluation import rollout_constant
-    from safe_rl.systems.pendulum import Pendulum
+    from safe_rl.price_of_safety import price_of_safety
 
     system = configs[0].system
     sys_ = make_system(system, **configs[0].system_params)
@@ -69,10 +72,9 @@ def _reference_rows(suite, configs) -> tuple[list, list]:
     for frac in suite.baselines:
         s = rollout_constant(system, frac * unit)
         baselines.append((f"constant w = {frac:g}·u_max", s.end_time))
-    rows_bound = time_optimal_bounds(sys_)
-    if isinstance(sys_, Pendulum):  # no closed form: the shooting solve, seeded by the fastest baseline
-        rows_bound.append(shooting_bound(sys_, max(suite.baselines) * unit))
-    return baselines, [(f"{b.label} ({b.kind})", b.end_time) for b in rows_bound]
+    cheap = {"directions": 2000, "shooting": False, "family_values": 5} if quick else {}
+    rows = price_of_safety(system, **cheap, **configs[0].system_params)
+    return baselines, [(f"{b.label} ({b.kind})", b.end_time) for b in rows if b.key != "best_constant"]
 
 
 def _earlier_train_seconds(out_dir: Path) -> float:

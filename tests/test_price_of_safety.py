@@ -1,0 +1,139 @@
+"""The price of safety to the global optimum: extremal scan, its cross-checks, the safe family."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import stat
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from safe_rl.bounds import double_integrator_time_optimal
+from safe_rl.cli import main
+from safe_rl.extremals import bang_bang_replay, costate_directions, hamiltonian_field, time_optimal_by_extremals
+from safe_rl.price_of_safety import price_of_safety
+from safe_rl.result_cache import ResultCache
+from safe_rl.safe_family import best_family_policy
+from safe_rl.systems import DoubleIntegrator, Pendulum
+from safe_rl.time_optimal import zero_order_hold_solve
+
+
+def test_costate_equation_is_minus_the_hamiltonian_gradient():
+    """ṗ = −∂H/∂x by autograd equals the pendulum's by hand: ṗ₁ = −p₂·cos θ, ṗ₂ = −p₁."""
+    p_sys = Pendulum()
+    x = torch.tensor([[0.3, -1.2], [2.5, 0.4]], dtype=torch.float64)
+    p = torch.tensor([[0.6, 0.8], [-0.3, 0.2]], dtype=torch.float64)
+    xdot, pdot, s = hamiltonian_field(p_sys, x, p)
+    u = torch.where(s > 0, -0.225, 0.225)  # minimises pᵀg·u
+    assert torch.allclose(xdot, torch.stack((x[:, 1], torch.sin(x[:, 0]) + u[:, 0]), -1))
+    assert torch.allclose(pdot, torch.stack((-p[:, 1] * torch.cos(x[:, 0]), -p[:, 0]), -1))
+    dirs, exhaustive = costate_directions(2, 8)
+    assert exhaustive and torch.allclose(dirs.norm(dim=-1), torch.ones(8, dtype=torch.float64))
+    dirs4, exhaustive4 = costate_directions(4, 64)
+    assert not exhaustive4 and dirs4.shape == (64, 4)
+
+
+def test_extremal_scan_hits_the_double_integrator_closed_form():
+    di = DoubleIntegrator()
+    exact = double_integrator_time_optimal(di)["to_goal"]
+    r = time_optimal_by_extremals(di, directions=720, horizon=3.0)
+    assert r.exhaustive and len(r.switch_times) == 1  # bang-bang with one switch, as the closed form
+    assert abs(r.end_time - exact) < 5e-3
+    assert abs(r.replayed_time - exact) < 5e-3  # solve_ivp under the same arcs
+    # no extremal is faster than the exact optimum (a feasible control cannot beat it)
+    assert r.end_time >= exact - 1e-3
+
+
+def test_bang_bang_replay_misses_when_the_switch_is_wrong():
+    di = DoubleIntegrator()
+    r = time_optimal_by_extremals(di, directions=720, horizon=3.0)
+    assert math.isinf(bang_bang_replay(di, [r.switch_times[0] + 0.3], r.torques, 3.0))
+
+
+def test_hold_optimum_is_never_below_the_continuous_one():
+    di = DoubleIntegrator()
+    r = time_optimal_by_extremals(di, directions=720, horizon=3.0)
+    hold = zero_order_hold_solve(di, r.switch_times, r.torques, r.end_time)
+    assert hold.converged
+    assert r.end_time - 1e-6 <= hold.end_time < r.end_time + 0.05  # 10 Hz decisions cost a few ms here
+    assert max(abs(u) for u in hold.torques) <= di.params.u_max
+
+
+def test_safe_family_rollout_is_never_slower_than_its_bases_and_is_achieved():
+    di = DoubleIntegrator()
+    r = best_family_policy("double_integrator", values=5, bases=[0.0, 0.31, 1.0])
+    exact = double_integrator_time_optimal(di)["to_goal"]
+    assert exact <= r.end_time <= r.base_time
+    assert r.end_time < r.base_time - 0.1  # a state-dependent w beats every constant one here
+    # achieved: the same parameters, replayed through the constrained env, end at the same time
+    import safe_rl
+
+    env = safe_rl.make_env("double_integrator")
+    td = env.reset()
+    for k, w in enumerate(r.params):
+        nxt = env.step(td.set("action", torch.tensor([[w]], dtype=torch.float64)))["next"]
+        assert not bool(nxt["lyapunov_violation"].any())
+        if bool(nxt["terminated"].any()):
+            break
+        td = nxt
+    assert k == len(r.params) - 1
+    assert float(nxt["time"]) == pytest.approx(r.end_time, abs=2e-3)  # the env's default dopri5 vs RK4
+
+
+def test_result_cache_is_private_atomic_and_ignores_bad_entries(tmp_path):
+    cache = ResultCache("t", root=tmp_path)
+    calls = []
+    value = cache.get_or_compute({"a": 1}, lambda: calls.append(1) or {"v": 2.5})
+    assert value == {"v": 2.5} and cache.get_or_compute({"a": 1}, lambda: calls.append(1)) == {"v": 2.5}
+    assert len(calls) == 1
+    assert stat.S_IMODE(os.stat(cache.folder).st_mode) == 0o700
+    path = cache.path({"a": 1})
+    path.write_text("{not json")  # corrupt: ignored and recomputed, then overwritten with a good entry
+    assert cache.get({"a": 1}) is None
+    assert cache.get_or_compute({"a": 1}, lambda: {"v": 3.0}) == {"v": 3.0}
+    other = json.loads(path.read_text())
+    other["key"] = "something else"  # an entry that claims another key is not used
+    path.write_text(json.dumps(other))
+    assert cache.get({"a": 1}) is None
+    assert not list(cache.folder.glob(".tmp-*"))
+
+
+def test_bound_cli_json_is_one_standard_object(capsys):
+    args = ["bound", "--system", "double_integrator", "--grid", "6", "--directions", "720", "--family-values", "5",
+            "--no-shooting", "--json"]
+    assert main(args) == 0
+    captured = capsys.readouterr()
+    out = json.loads(captured.out, parse_constant=lambda c: pytest.fail(f"non-standard JSON {c}"))
+    assert out["system"] == "double_integrator" and out["cache"].endswith("bounds")
+    rows = {r["key"]: r for r in out["rows"]}
+    assert set(rows) == {"time_optimal_closed_form", "time_optimal_to_origin", "best_constant", "time_optimal",
+                         "safe_family"}
+    assert rows["time_optimal"]["kind"] == "global optimum"
+    assert abs(rows["time_optimal"]["end_time"] - rows["time_optimal_closed_form"]["end_time"]) < 5e-3
+    assert rows["time_optimal"]["end_time"] <= rows["safe_family"]["end_time"] <= rows["best_constant"]["end_time"]
+    assert "extremal scan" in captured.err  # progress on stderr
+    assert main(["bound", "--system", "double_integrator", "--directions", "0"]) == 2
+    assert "--directions must be >= 1" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_pendulum_price_of_safety_to_the_global_optimum():
+    """The issue's figures: the scan's minimum, cross-checked within 1 %, and the safe ceiling."""
+    start = time.perf_counter()
+    rows = {r.key: r for r in price_of_safety("pendulum")}
+    cold = time.perf_counter() - start
+    t_opt = rows["time_optimal"]
+    assert t_opt.kind == "global optimum"
+    assert abs(rows["time_optimal_cross_check"].end_time - t_opt.end_time) <= 0.01 * t_opt.end_time
+    assert t_opt.end_time < 18.40  # the old local optimum of shooting from the safe controller was far off
+    assert rows["energy_lower_bound"].end_time < t_opt.end_time <= rows["zero_order_hold"].end_time + 1e-6
+    assert t_opt.end_time <= rows["safe_family"].end_time <= rows["best_constant"].end_time + 1e-12
+    # the second call reads every expensive row from the cache
+    start = time.perf_counter()
+    again = {r.key: r for r in price_of_safety("pendulum")}
+    assert time.perf_counter() - start < min(10.0, cold / 3)
+    assert {k: r.end_time for k, r in again.items()} == {k: r.end_time for k, r in rows.items()}
