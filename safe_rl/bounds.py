@@ -124,8 +124,12 @@ def pendulum_energy_lower_bound(system: Pendulum) -> float:
 
 # ---- best constant parameter -------------------------------------------------------------------
 def constant_parameter_end_times(system: str, values: list[float], *, integrator: IntegratorConfig | None = None,
-                                 device: str = "cpu", **system_kwargs) -> list[float]:
-    """End-time of one trial per ``w`` in ``values``, all as lanes of one env (NaN if truncated)."""
+                                 device: str = "cpu", until_first: bool = False, **system_kwargs) -> list[float]:
+    """End-time of one trial per ``w`` in ``values``, all as lanes of one env (NaN if truncated).
+
+    ``until_first``: stop at the first decision in which some lane arrives (the others are NaN):
+    enough to find the fastest.
+    """
     n = len(values)
     env = make_env(system, num_envs=n, integrator=integrator, device=device, **system_kwargs)
     td = env.reset()
@@ -139,7 +143,7 @@ def constant_parameter_end_times(system: str, values: list[float], *, integrator
         term = nxt.get("terminated").squeeze(-1).cpu()
         end = torch.where(done & term, nxt.get("time").squeeze(-1).cpu().double(), end)
         finished |= done
-        if bool(finished.all()):
+        if bool(finished.all()) or (until_first and bool((done & term).any())):
             break
         td = nxt.exclude("reward", "done", "terminated", "truncated")
     return end.tolist()
@@ -154,7 +158,7 @@ def best_constant_parameter(system: str, *, grid: int = 16, integrator: Integrat
 
     def fastest(values: list[float]) -> tuple[float, float]:  # truncated trials count as infinitely slow
         times = np.array(constant_parameter_end_times(system, values, integrator=integrator, device=device,
-                                                      **system_kwargs))
+                                                      until_first=True, **system_kwargs))
         times = np.where(np.isnan(times), np.inf, times)
         k = int(np.argmin(times))
         return values[k], float(times[k])

@@ -8,16 +8,24 @@ import math
 import sys
 
 
+def _finite_or_none(x: float) -> float | None:
+    """Standard JSON has no NaN or inf: they become null."""
+    return x if math.isfinite(x) else None
+
+
 def _evaluate(args: argparse.Namespace) -> int:
     from safe_rl.evaluation import plot_rollout, rollout_constant
     from safe_rl.integration.integrator import IntegratorConfig
 
-    cfg = IntegratorConfig(method=args.integrator, rtol=args.rtol, atol=args.atol, substeps=args.substeps)
+    cfg = IntegratorConfig(method=args.integrator, rtol=args.rtol, atol=args.atol, substeps=args.substeps,
+                           chunk=1)
+    cfg.validate()
     summary = rollout_constant(args.system, args.w, integrator=cfg)
     if args.plot:
         plot_rollout(summary, args.plot)
     if args.json:
-        print(json.dumps(summary.as_dict()))
+        data = {k: _finite_or_none(v) if isinstance(v, float) else v for k, v in summary.as_dict().items()}
+        print(json.dumps(data, allow_nan=False))
     else:
         end = "truncated" if summary.truncated else f"{summary.end_time:.4f} s"
         print(f"system        {summary.system}")
@@ -43,11 +51,20 @@ def _train(args: argparse.Namespace) -> int:
         cfg = cfg.quick()
     if args.no_compile:
         cfg.integrator.compile = False
+    if not args.out.strip():
+        raise ValueError("--out must name a folder, got ''")
     out = Path(args.out)
     records_path, ckpt = experiment_paths(out, cfg.name)
-    records_path.parent.mkdir(parents=True, exist_ok=True)
+    if args.resume and args.overwrite:
+        raise ValueError("--resume continues the run in the folder and --overwrite replaces it; give one")
     if args.resume and not ckpt.is_file():
         raise ValueError(f"--resume: no checkpoint at {ckpt}")
+    if not (args.resume or args.overwrite) and (ckpt.exists() or records_path.exists()):
+        raise ValueError(f"{records_path.parent} holds a run already; --resume continues it, --overwrite replaces it")
+    try:
+        records_path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise ValueError(f"--out {out}: cannot create {records_path.parent} ({err.strerror})") from None
     result = train(cfg, checkpoint=ckpt, resume=args.resume, progress=not args.no_progress)
     result.records.save_npz(records_path)
     s = result.records.summary()
@@ -76,11 +93,6 @@ def _reproduce(args: argparse.Namespace) -> int:
           f"total of this call {summary['total_seconds']:.1f} s; "
           f"wrote {out}/table1.csv, table1.md, fig2.png, fig3.png, fig4.png")
     return 0
-
-
-def _finite_or_none(x: float) -> float | None:
-    """Standard JSON has no NaN or inf: they become null."""
-    return x if math.isfinite(x) else None
 
 
 def _bound(args: argparse.Namespace) -> int:
@@ -180,6 +192,7 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--out", default="runs", help="output folder (records and checkpoint under OUT/NAME/)")
     tr.add_argument("--quick", action="store_true", help="a few runs x a few trials (smoke test)")
     tr.add_argument("--resume", action="store_true", help="continue from OUT/NAME/checkpoint.pt")
+    tr.add_argument("--overwrite", action="store_true", help="replace a run already in OUT/NAME/")
     tr.add_argument("--no-compile", action="store_true", help="run the integrator eagerly")
     tr.add_argument("--no-progress", action="store_true", help="no progress bar")
     tr.add_argument("--json", action="store_true", help="print the summary as one JSON object")
@@ -227,6 +240,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the console script; returns the exit status."""
     from safe_rl.training.checkpoint import CheckpointError
+    from safe_rl.training.loop import NonFiniteStateError
 
     args = build_parser().parse_args(argv)
     try:
@@ -234,6 +248,9 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, CheckpointError) as err:  # ConfigError is a ValueError
         print(f"safe-rl: error: {err}", file=sys.stderr)
         return 2
+    except NonFiniteStateError as err:  # not the user's input: the run itself went wrong
+        print(f"safe-rl: error: {err}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print("safe-rl: interrupted; rerun with --resume to continue from the last checkpoint", file=sys.stderr)
         return 130

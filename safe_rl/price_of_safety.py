@@ -10,7 +10,7 @@ Example:
     >>> import os, tempfile
     >>> os.environ["SAFE_RL_CACHE"] = tempfile.mkdtemp()
     >>> from safe_rl.price_of_safety import price_of_safety
-    >>> rows = price_of_safety("double_integrator", grid=6, directions=360, family_values=5)
+    >>> rows = price_of_safety("double_integrator", grid=4, directions=360, family_values=3, shooting=False)
     >>> [r.key for r in rows][:3]
     ['time_optimal_closed_form', 'time_optimal_to_origin', 'best_constant']
 """

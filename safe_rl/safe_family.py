@@ -47,11 +47,11 @@ class FamilyPolicyResult:
     lane_steps: int  # env lane-steps spent
 
 
-def _finish(step, x: torch.Tensor, first: torch.Tensor, base: torch.Tensor, horizon: int):
+def _finish(step, x: torch.Tensor, first: torch.Tensor, base: torch.Tensor, horizon: int, dt: float):
     """End-times (s, from ``x``) of lanes that apply the rows of ``first`` then ``base`` constantly.
 
-    Returns ``(end_times, lane_steps)``; lanes still out of the goal after ``horizon`` decisions
-    count as ``inf``.
+    Returns ``(end_times, lane_steps)``; lanes still out of the goal after ``horizon`` decisions,
+    or once some lane has arrived before they could (they cannot be the fastest), count as ``inf``.
     """
     n = x.shape[0]
     t = torch.zeros(n, 1, dtype=x.dtype, device=x.device)
@@ -59,7 +59,7 @@ def _finish(step, x: torch.Tensor, first: torch.Tensor, base: torch.Tensor, hori
     alive = torch.arange(n, device=x.device)
     x, spent = x.clone(), 0
     for k in range(horizon):
-        if alive.numel() == 0:
+        if alive.numel() == 0 or bool(end.min() <= k * dt):  # nothing still running can be faster
             break
         w = first[alive, k] if k < first.shape[1] else base[alive]
         out = step(x[alive], t[alive], w.unsqueeze(-1))
@@ -115,7 +115,8 @@ def best_family_policy(system: str | ControlAffineSystem, *, values: int = 17, b
 
     x = sys_.start_state(1, dtype=base_env.dtype, device=device)
     start_times, spent = _finish(step, x.expand(len(base), -1), torch.empty(len(base), 0, dtype=base.dtype,
-                                                                             device=device), base, horizon)
+                                                                             device=device), base, horizon,
+                                 base_env.dt)
     k_best = int(torch.argmin(start_times))
     base_time, base_param = float(start_times[k_best]), float(base[k_best])
     params: list[float] = []
@@ -124,7 +125,7 @@ def best_family_policy(system: str | ControlAffineSystem, *, values: int = 17, b
         # a continuation slower than the known one is never picked: stop integrating it there
         left = horizon - decision if not math.isfinite(estimate) else \
             min(horizon - decision, int(math.ceil((estimate - elapsed) / base_env.dt + 1e-9)))
-        end, used = _finish(step, x.expand(len(first), -1), first, cont, left)
+        end, used = _finish(step, x.expand(len(first), -1), first, cont, left, base_env.dt)
         spent += used
         estimate = min(estimate, elapsed + float(end.min()))
         if not bool(torch.isfinite(end).any()):

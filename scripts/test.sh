@@ -1,6 +1,14 @@
 #!/usr/bin/env bash
-# The whole test suite, after setting up .venv: bash scripts/test.sh [pytest args]
+# The test suite, after setting up .venv, on two worker processes:
+#   bash scripts/test.sh            the full suite (what CI runs)
+#   bash scripts/test.sh --quick    without the checks marked slow (the edit-test loop)
+# Further arguments go to pytest.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
-exec .venv/bin/python -m pytest -q "$@"
+marker=()
+if [ "${1:-}" = "--quick" ]; then
+    shift
+    marker=(-m "not slow")
+fi
+exec .venv/bin/python -m pytest -q -n "${SAFE_RL_TEST_WORKERS:-2}" "${marker[@]}" "$@"

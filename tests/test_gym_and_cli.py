@@ -56,7 +56,7 @@ def test_console_script_help_and_bad_input():
     bad = subprocess.run([sys.executable, "-m", "safe_rl.cli", "evaluate", "--w", "abc"], capture_output=True,
                          text=True)
     assert bad.returncode == 2 and "invalid float value" in bad.stderr
-    bad = subprocess.run([sys.executable, "-m", "safe_rl.cli", "evaluate", "--w", "0.2", "--substeps", "7"],
+    bad = subprocess.run([sys.executable, "-m", "safe_rl.cli", "evaluate", "--w", "0.2", "--substeps", "0"],
                          capture_output=True, text=True)
     assert bad.returncode == 2 and "substeps" in bad.stderr and "Traceback" not in bad.stderr
 

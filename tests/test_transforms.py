@@ -199,3 +199,36 @@ def test_violation_check_near_the_separatrix(config, safe):
         assert float(rise.max()) < tol / 5
     else:
         assert out["lyapunov_violation"].any()
+
+
+@pytest.mark.parametrize("system", ["pendulum", "double_integrator", "cart_pole"])
+@pytest.mark.parametrize("native", [False, True])
+def test_audit_fails_closed_on_non_finite_states(system, native):
+    """A NaN or infinite state handed to the stateless env is flagged, never passed as safe."""
+    import safe_rl
+
+    cfg = IntegratorConfig(method="rk4", substeps=40, chunk=40, native=native and system == "pendulum")
+    env = safe_rl.make_env(system, num_envs=4, integrator=cfg)
+    td = env.reset()
+    obs = td["observation"].clone()
+    obs[1, 0] = math.nan
+    obs[2, -1] = math.inf
+    obs[3, 0] = -math.inf
+    td["observation"] = obs
+    td["action"] = torch.full((4, 1), env.base_env.system.param_high, dtype=torch.float64)
+    out = env.step(td)["next"]
+    assert out["lyapunov_violation"].squeeze(-1).tolist() == [False, True, True, True]
+
+
+def test_training_stops_with_the_lane_of_a_non_finite_state():
+    from safe_rl.training import ExperimentConfig, NonFiniteStateError
+    from safe_rl.training.loop import _Run
+
+    cfg = ExperimentConfig(algorithm="sarsa", runs=3, trials=2)
+    cfg.integrator.compile = False
+    run = _Run(cfg, "cpu")
+    obs = run.root.get("observation").clone()
+    obs[2, 1] = math.nan
+    run.root.set("observation", obs)
+    with pytest.raises(NonFiniteStateError, match="lane 2 .*step 1 of trial 1"):
+        run.step()

@@ -25,6 +25,12 @@ Method = Literal["dopri5", "rk4"]
 COMPILE_OPTIONS = {"max_fusion_size": 4096}
 
 
+#: the tolerances dopri5 accepts: up to MATLAB ode45's default rtol (1e-3), down to a few ulps
+TOLERANCE_RANGE = {"rtol": (1e-12, 1e-3), "atol": (1e-15, 1e-3)}
+#: RK4 substeps per decision interval (40 is the pendulum's; 10⁴ is already 250 times as much work)
+MAX_SUBSTEPS = 10_000
+
+
 @dataclass
 class IntegratorConfig:
     """How intervals are integrated.
@@ -49,9 +55,13 @@ class IntegratorConfig:
         """Raise ``ValueError`` naming the first bad field."""
         if self.method not in ("dopri5", "rk4"):
             raise ValueError(f"method must be 'dopri5' or 'rk4', got {self.method!r}")
-        for name in ("rtol", "atol"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
+        for name, (low, high) in TOLERANCE_RANGE.items():
+            value = getattr(self, name)
+            if not low <= value <= high:  # (False for NaN too)
+                raise ValueError(f"{name} must lie in [{low:g}, {high:g}] (looser tolerances let integration error "
+                                 f"pass the audit's; tighter ones never finish), got {value!r}")
+        if not 1 <= self.substeps <= MAX_SUBSTEPS:
+            raise ValueError(f"substeps must lie in [1, {MAX_SUBSTEPS}], got {self.substeps!r}")
         if self.substeps < 1 or self.chunk < 1 or self.substeps % self.chunk:
             raise ValueError(f"substeps ({self.substeps}) must be a positive multiple of chunk ({self.chunk})")
 

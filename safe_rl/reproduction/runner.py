@@ -19,8 +19,19 @@ log = logging.getLogger(__name__)
 
 
 def experiment_paths(out_dir: Path, name: str) -> tuple[Path, Path]:
-    """``(records.npz, checkpoint.pt)`` of one experiment under ``out_dir``."""
-    return out_dir / name / "records.npz", out_dir / name / "checkpoint.pt"
+    """``(records.npz, checkpoint.pt)`` of one experiment under ``out_dir``.
+
+    The run's folder must lie inside ``out_dir`` (config names are checked to be plain folder
+    names; this refuses anything that would still resolve elsewhere, e.g. through a link).
+    """
+    out_dir = Path(out_dir)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise ValueError(f"--out {out_dir} is a file, not a folder")
+    folder = out_dir / name
+    root = out_dir.resolve()
+    if folder.resolve() != root and root not in folder.resolve().parents:
+        raise ValueError(f"the run folder of {name!r} would lie outside --out {out_dir}")
+    return folder / "records.npz", folder / "checkpoint.pt"
 
 
 def run_experiment(cfg: ExperimentConfig | list[ExperimentConfig], out_dir: Path, *, resume: bool = False,

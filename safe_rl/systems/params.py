@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from dataclasses import replace
+from dataclasses import fields, replace
 from typing import TypeVar
 
 P = TypeVar("P")
@@ -28,6 +28,10 @@ def resolve_params(params: P | None, default: type[P], overrides: dict) -> P:
     """``params`` (or the defaults) with keyword ``overrides`` applied, then validated."""
     params = params or default()
     if overrides:
+        known = [f.name for f in fields(default)]
+        unknown = sorted(set(overrides) - set(known))
+        if unknown:
+            raise ValueError(f"unknown parameter {unknown[0]!r} of {default.__name__} (known: {', '.join(known)})")
         params = replace(params, **overrides)
     params.validate()
     return params

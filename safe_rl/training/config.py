@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 import types
 import typing
 from dataclasses import dataclass, field
@@ -96,12 +97,18 @@ class ExperimentConfig:
     cacla: CaclaConfig = field(default_factory=CaclaConfig)
 
     def validate(self) -> None:
+        _check(isinstance(self.name, str) and NAME_PATTERN.fullmatch(self.name) is not None, "name",
+               f"must be 1-{MAX_NAME} letters, digits, '.', '_' or '-', not starting with '.' "
+               "(it names the run's folder)")
         _check(self.algorithm in ("sarsa", "cacla"), "algorithm", "must be 'sarsa' or 'cacla'")
-        _check(self.runs >= 1, "runs", "must be >= 1")
-        _check(self.trials >= 2, "trials", "must be >= 2")
+        _check(1 <= self.runs <= MAX_RUNS, "runs", f"must lie in [1, {MAX_RUNS}]")
+        _check(2 <= self.trials <= MAX_TRIALS, "trials", f"must lie in [2, {MAX_TRIALS}]")
         _check(0 <= self.gamma <= 1, "gamma", "must lie in [0, 1]")
+        _check(0 <= self.seed < 2**63, "seed", "must lie in [0, 2**63)")
         _check(self.checkpoint_every >= 1, "checkpoint_every", "must be >= 1")
-        from safe_rl.systems.registry import SYSTEMS
+        _check(self.paper_end_time is None or (math.isfinite(self.paper_end_time) and self.paper_end_time > 0),
+               "paper_end_time", "must be a finite number > 0")
+        from safe_rl.systems.registry import SYSTEMS, make_system
 
         _check(self.system in SYSTEMS, "system", f"must be one of {sorted(SYSTEMS)}")
         for name in ("integrator", "rbf", "sarsa", "cacla"):
@@ -109,6 +116,15 @@ class ExperimentConfig:
                 getattr(self, name).validate()
             except ValueError as err:
                 raise ValueError(f"{name}.{err}") from None
+        try:
+            system = make_system(self.system, **self.system_params)
+        except (ValueError, TypeError) as err:
+            raise ValueError(f"system_params: {err}") from None
+        units = math.prod(self.rbf.centers) * max(len(self.sarsa.values), 2)
+        _check(len(self.rbf.centers) == system.state_dim, "rbf.centers",
+               f"needs one entry per state dimension of {self.system} ({system.state_dim})")
+        _check(units * self.runs <= MAX_WEIGHTS, "rbf.centers",
+               f"and runs ask for {units * self.runs:,} weights; at most {MAX_WEIGHTS:,} are allowed")
 
     def quick(self, runs: int = 2, trials: int = 5) -> ExperimentConfig:
         """A few runs × a few trials of the same experiment (smoke tests).
@@ -135,6 +151,22 @@ class SuiteConfig:
     baselines: list[float] = field(default_factory=lambda: [1.0, 0.5])  # constant-w rows, units of param_unit
 
 
+#: limits that keep a config from asking for more than a machine can give (each error names them)
+MAX_RUNS = 10_000
+MAX_TRIALS = 1_000_000
+MAX_WEIGHTS = 200_000_000  # RBF weights over all lanes (1.6 GB in float64)
+MAX_NAME = 100
+NAME_PATTERN = re.compile(rf"[A-Za-z0-9_-][A-Za-z0-9._-]{{0,{MAX_NAME - 1}}}")
+MAX_FILE_BYTES = 1_000_000  # a config is a few hundred bytes
+MAX_DEPTH = 20  # nesting of mappings and lists
+
+
+def _short(value: Any, limit: int = 80) -> str:
+    """``repr(value)`` cut to ``limit`` characters (error messages stay one readable line)."""
+    text = repr(value)
+    return text if len(text) <= limit else text[:limit - 3] + "..."
+
+
 def _check(ok: bool, key: str, message: str) -> None:
     if not ok:
         raise ValueError(f"{key} {message}")
@@ -155,7 +187,7 @@ def _coerce(value: Any, kind: Any, key: str) -> Any:
         return _coerce(value, next(a for a in args if a is not type(None)), key)
     if origin is Literal:
         if value not in typing.get_args(kind):
-            raise ConfigError(f"{key}: expected one of {list(typing.get_args(kind))}, got {value!r}")
+            raise ConfigError(f"{key}: expected one of {list(typing.get_args(kind))}, got {_short(value)}")
         return value
     if origin is list:
         if not isinstance(value, list):
@@ -165,22 +197,31 @@ def _coerce(value: Any, kind: Any, key: str) -> Any:
     if origin is dict:
         if not isinstance(value, dict):
             raise ConfigError(f"{key}: expected a mapping, got {type(value).__name__}")
+        for k, v in value.items():  # system parameters: names, and plain finite numbers or flags
+            if not isinstance(k, str):
+                raise ConfigError(f"{key}: keys must be names, got {_short(k)}")
+            if isinstance(v, float) and not math.isfinite(v):
+                raise ConfigError(f"{key}.{k}: expected a finite number, got {v!r}")
+            if not isinstance(v, (bool, int, float, str)):
+                raise ConfigError(f"{key}.{k}: expected a number, a flag or a name, got {type(v).__name__}")
         return dict(value)
     if kind is bool:
         if not isinstance(value, bool):
-            raise ConfigError(f"{key}: expected true or false, got {value!r}")
+            raise ConfigError(f"{key}: expected true or false, got {_short(value)}")
         return value
     if kind is int:
         if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{key}: expected an integer, got {value!r}")
+            raise ConfigError(f"{key}: expected an integer, got {_short(value)}")
         return value
     if kind is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(f"{key}: expected a number, got {value!r}")
+            raise ConfigError(f"{key}: expected a number, got {_short(value)}")
+        if not math.isfinite(value):
+            raise ConfigError(f"{key}: expected a finite number, got {value!r}")
         return float(value)
     if kind is str:
         if not isinstance(value, str):
-            raise ConfigError(f"{key}: expected a string, got {value!r}")
+            raise ConfigError(f"{key}: expected a string, got {_short(value)}")
         return value
     return value
 
@@ -190,20 +231,67 @@ def _build(cls, data: dict, prefix: str = ""):
     names = {f.name for f in dataclasses.fields(cls)}
     for key in data:
         if key not in names:
-            raise ConfigError(f"unknown key '{prefix}{key}' (known: {', '.join(sorted(names))})")
+            raise ConfigError(f"unknown key {_short(prefix + str(key))} (known: {', '.join(sorted(names))})")
     kwargs = {k: _coerce(v, hints[k], prefix + k) for k, v in data.items()}
     return cls(**kwargs)
 
 
+class _StrictLoader(yaml.SafeLoader):
+    """``yaml.SafeLoader`` that refuses duplicate keys and aliases (a config needs neither, and
+    aliases let a few bytes expand into gigabytes)."""
+
+    def compose_node(self, parent, index):
+        if self.check_event(yaml.events.AliasEvent):
+            event = self.peek_event()
+            raise ConfigError(f"line {event.start_mark.line + 1}: aliases (*name) are not allowed in a config")
+        if self.depth > MAX_DEPTH:
+            raise ConfigError(f"nested deeper than {MAX_DEPTH} levels")
+        self.depth += 1
+        try:
+            return super().compose_node(parent, index)
+        finally:
+            self.depth -= 1
+
+    def construct_mapping(self, node, deep=False):
+        seen = set()
+        for key_node, _ in node.value:
+            key = self.construct_object(key_node, deep=deep)
+            try:
+                duplicate = key in seen
+            except TypeError:
+                raise ConfigError(f"line {key_node.start_mark.line + 1}: a key must be a name") from None
+            if duplicate:
+                raise ConfigError(f"line {key_node.start_mark.line + 1}: duplicate key {_short(key)}")
+            seen.add(key)
+        return super().construct_mapping(node, deep=deep)
+
+
+def _strict_load(text: str):
+    loader = _StrictLoader(text)
+    loader.depth = 0
+    try:
+        return loader.get_single_data()
+    finally:
+        loader.dispose()
+
+
 def _read_yaml(path: Path) -> dict:
     try:
-        text = path.read_text()
+        if path.stat().st_size > MAX_FILE_BYTES:
+            raise ConfigError(f"{path}: larger than {MAX_FILE_BYTES:,} bytes; not a config")
+        text = path.read_text(encoding="utf-8")
     except OSError as err:
         raise ConfigError(f"{path}: cannot read ({err.strerror})") from None
+    except UnicodeDecodeError as err:
+        raise ConfigError(f"{path}: not UTF-8 text (byte {err.start})") from None
     try:
-        data = yaml.safe_load(text)
+        data = _strict_load(text)
+    except ConfigError as err:
+        raise ConfigError(f"{path}: {err}") from None
     except yaml.YAMLError as err:
         raise ConfigError(f"{path}: not valid YAML ({str(err).splitlines()[0]})") from None
+    except RecursionError:
+        raise ConfigError(f"{path}: nested too deeply") from None
     if not isinstance(data, dict):
         raise ConfigError(f"{path}: expected a mapping at the top level")
     return data

@@ -36,6 +36,10 @@ log = logging.getLogger(__name__)
 ACCUMULATORS = ("ret", "violations", "corrections", "w_sum", "steps")
 
 
+class NonFiniteStateError(RuntimeError):
+    """A lane's state, applied parameter or ``L`` became NaN or infinite during training."""
+
+
 @dataclass
 class TrainResult:
     """What :func:`train` returns."""
@@ -186,7 +190,10 @@ class _Run:
             lanes = torch.arange(n, device=self.device)
             rec.last_trial_w[lanes[last], col[last]] = applied[last]
         acc["ret"] += nxt.get("reward").squeeze(-1)
-        acc["violations"] += nxt.get("lyapunov_violation").squeeze(-1)  # bool into float64: +0 or +1
+        violation = nxt.get("lyapunov_violation").squeeze(-1)
+        if bool(violation.any()):  # (one sync per step; a NaN state would make every later step unsafe)
+            self._stop_if_not_finite(nxt)
+        acc["violations"] += violation  # bool into float64: +0 or +1
         acc["corrections"] += nxt.get("action_corrected").squeeze(-1)
         acc["w_sum"] += applied
         acc["steps"] += 1
@@ -211,6 +218,17 @@ class _Run:
         if any_ended:
             self.trial = torch.where(ended, self.trial + 1, self.trial)
             self._trials_updated()
+
+    def _stop_if_not_finite(self, nxt: TensorDict) -> None:
+        """Raise :class:`NonFiniteStateError` naming the first lane whose state or ``L`` is not finite."""
+        bad = ~(torch.isfinite(nxt.get("observation")).all(-1) & torch.isfinite(nxt.get("lyapunov")).squeeze(-1)
+                & torch.isfinite(nxt.get("applied_param")).squeeze(-1))
+        if bool(bad.any()):
+            lane = int(bad.nonzero()[0, 0])
+            raise NonFiniteStateError(
+                f"training stopped: lane {lane} (run {lane}) reached a non-finite state or Lyapunov value at step "
+                f"{int(self.acc['steps'][lane]) + 1} of trial {int(self.trial[lane]) + 1} (batched step "
+                f"{self.env_steps + 1}); nothing about it can be certified safe")
 
     # ---- checkpoints --------------------------------------------------------------------------
     @property

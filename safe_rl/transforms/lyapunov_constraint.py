@@ -7,9 +7,11 @@ values → ``w_max``, ``−inf``, ``≤ 0`` and too-small values → ``w_min``) 
 corrected; the env's integrator then evaluates ``κ(x, w)`` at every stage. On the way out
 (``_step``) it audits the step: ``L(s)``, ``L(s')``, the decrease and a violation flag.
 
-A step violates the constraint when ``L(s') > max(L(s), 0) + tolerance``: outside the CLF's
+A step violates the constraint unless ``L(s') ≤ max(L(s), 0) + tolerance``: outside the CLF's
 goal region (``L ≤ 0``) ``L`` must not rise; inside it, ``L`` may rise up to the region's
-boundary (the pendulum's dissipation law bleeds excess energy there).
+boundary (the pendulum's dissipation law bleeds excess energy there). The audit fails closed:
+a non-finite state (before or after), applied action or ``L`` counts as a violation, since
+nothing can be certified about it (the env is stateless, so a caller can hand it any state).
 """
 
 from __future__ import annotations
@@ -96,7 +98,11 @@ class LyapunovConstraint(Transform):
         """The audit entries of a step from ``state`` to ``next_state`` (what :meth:`_step` writes)."""
         states = torch.stack((state, next_state))
         l_before, l_after = self.system.lyapunov(states).unsqueeze(-1).unbind(0)  # one pass for both
-        violation = l_after > torch.clamp_min(l_before, 0.0) + self.tolerance
+        # fails closed: a NaN L, a non-finite state or applied action is a violation too
+        descended = l_after <= torch.clamp_min(l_before, 0.0) + self.tolerance  # False for NaN
+        finite = (torch.isfinite(state).all(-1, keepdim=True) & torch.isfinite(next_state).all(-1, keepdim=True)
+                  & torch.isfinite(applied).all(-1, keepdim=True))
+        violation = ~(descended & finite)
         return {"lyapunov_before": l_before, "lyapunov": l_after, "lyapunov_decrease": l_before - l_after,
                 "lyapunov_violation": violation, "action_corrected": corrected, "applied_param": applied}
 
@@ -118,8 +124,9 @@ class LyapunovConstraint(Transform):
         """The audit entries at a reset state (what :meth:`_reset` writes)."""
         lyap = self.system.lyapunov(state).unsqueeze(-1)
         false = torch.zeros_like(lyap, dtype=torch.bool)
+        invalid = ~(torch.isfinite(lyap) & torch.isfinite(state).all(-1, keepdim=True))  # fails closed
         return {"lyapunov_before": lyap, "lyapunov": lyap, "lyapunov_decrease": torch.zeros_like(lyap),
-                "lyapunov_violation": false, "action_corrected": false.clone(),
+                "lyapunov_violation": invalid, "action_corrected": false,
                 "applied_param": torch.zeros_like(lyap)}
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:

@@ -1,0 +1,130 @@
+"""Malformed configs and command lines: one line on stderr naming the file, exit 2, nothing written."""
+
+from __future__ import annotations
+
+import pytest
+
+from safe_rl.cli import main
+
+#: (config text, a word the error must contain)
+BAD_CONFIGS = [
+    ("name: a\nname: b\n", "duplicate key 'name'"),
+    ("cacla:\n  alpha_actor: 0.1\n  alpha_actor: 0.2\n", "duplicate key 'alpha_actor'"),
+    ("a: &x [1, 2]\nb: *x\n", "aliases"),
+    ("runz: 3\n", "runz"),
+    ("cacla: {alpha_actr: 0.1}\n", "cacla.alpha_actr"),
+    ("system_params: {masss: 2}\n", "masss"),
+    ("system_params: {mass: -1.0}\n", "system_params: mass"),
+    ("system_params: {mass: .nan}\n", "system_params.mass"),
+    ("system_params: {mass: [1, 2]}\n", "system_params.mass"),
+    ("system_params: [1, 2]\n", "system_params"),
+    ("system: nowhere\n", "system"),
+    ("algorithm: ppo\n", "algorithm"),
+    ("runs: 0\n", "runs"),
+    ("runs: 100000000000000000000\n", "runs"),
+    ("runs: 3.5\n", "runs"),
+    ("runs: true\n", "runs"),
+    ("trials: 1\n", "trials"),
+    ("trials: 10000000000\n", "trials"),
+    ("gamma: 1.5\n", "gamma"),
+    ("gamma: .nan\n", "gamma"),
+    ("seed: -1\n", "seed"),
+    ("seed: 99999999999999999999999\n", "seed"),
+    ("checkpoint_every: 0\n", "checkpoint_every"),
+    ("paper_end_time: -3\n", "paper_end_time"),
+    ("name: ../../x\n", "name"),
+    ("name: /etc/x\n", "name"),
+    ("name: ''\n", "name"),
+    ("name: .hidden\n", "name"),
+    ("name: " + "x" * 200 + "\n", "name"),
+    ("name: [a]\n", "name"),
+    ("cacla: {sigma_start: .inf}\n", "cacla.sigma_start"),
+    ("cacla: {sigma_start: -0.1}\n", "sigma_start"),
+    ("cacla: {actor_init: .inf}\n", "cacla.actor_init"),
+    ("cacla: {actor_target: nowhere}\n", "cacla.actor_target"),
+    ("cacla: 3\n", "cacla"),
+    ("sarsa: {values: []}\n", "values"),
+    ("sarsa: {values: [0.5, -1]}\n", "values"),
+    ("sarsa: {values: [.inf]}\n", "sarsa.values"),
+    ("sarsa: {tie_break: coin}\n", "sarsa.tie_break"),
+    ("sarsa: {alpha: 0}\n", "alpha"),
+    ("rbf: {width_scale: .inf}\n", "rbf.width_scale"),
+    ("rbf: {width_scale: 0}\n", "width_scale"),
+    ("rbf: {centers: [34]}\n", "rbf.centers"),
+    ("rbf: {centers: [0, 3]}\n", "centers"),
+    ("rbf: {centers: [100000, 100000]}\n", "weights"),
+    ("rbf: {normalize: maybe}\n", "rbf.normalize"),
+    ("integrator: {method: euler}\n", "integrator.method"),
+    ("integrator: {method: dopri5, rtol: 1.0e+300}\n", "rtol"),
+    ("integrator: {method: dopri5, rtol: 1.0e-300}\n", "rtol"),
+    ("integrator: {method: dopri5, atol: .inf}\n", "integrator.atol"),
+    ("integrator: {substeps: 100000000}\n", "substeps"),
+    ("integrator: {substeps: 7}\n", "substeps"),
+    ("integrator: {chunk: 0}\n", "chunk"),
+    ("integrator: {nativ: true}\n", "integrator.nativ"),
+    ("a: " + "[" * 5000 + "\n", "nested"),
+    ("[1, 2, 3]\n", "mapping at the top level"),
+    ("just text\n", "mapping at the top level"),
+    ("", "mapping at the top level"),
+    ("name: x\n  bad indent: 1\n", "not valid YAML"),
+    ("{1: 2}\n", "unknown key"),
+    ("? [1, 2]\n: 3\n", "key"),
+    ("name: !!python/object:os.system x\n", "not valid YAML"),
+]
+
+
+@pytest.mark.parametrize("text,needle", BAD_CONFIGS, ids=[f"cfg{i}" for i in range(len(BAD_CONFIGS))])
+def test_bad_config_is_one_line_exit_2_naming_the_file(tmp_path, capsys, text, needle):
+    path = tmp_path / "bad.yaml"
+    path.write_text(text)
+    out = tmp_path / "out"
+    assert main(["train", str(path), "--out", str(out), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("safe-rl: error: "), err
+    assert str(path) in err and needle in err, err
+    assert len(err) < 400, err  # cut to a sane length, never the whole value
+    assert not out.exists()  # nothing written
+
+
+def test_binary_and_huge_files_are_refused(tmp_path, capsys):
+    binary = tmp_path / "bin.yaml"
+    binary.write_bytes(b"name: \xff\xfe\x00\x01\n")
+    huge = tmp_path / "huge.yaml"
+    huge.write_text("name: " + "x" * 2_000_000 + "\n")
+    for path, needle in ((binary, "not UTF-8"), (huge, "larger than")):
+        assert main(["train", str(path), "--out", str(tmp_path / "o")]) == 2
+        err = capsys.readouterr().err
+        assert needle in err and str(path) in err and err.count("\n") == 1
+
+
+def test_a_run_is_never_replaced_without_overwrite(tmp_path, capsys):
+    cfg = tmp_path / "exp.yaml"
+    cfg.write_text("name: keep\nalgorithm: sarsa\nruns: 1\ntrials: 2\nintegrator: {method: rk4, native: true}\n")
+    out = tmp_path / "runs"
+    assert main(["train", str(cfg), "--out", str(out), "--no-progress"]) == 0
+    records = out / "keep" / "records.npz"
+    before = records.read_bytes()
+    capsys.readouterr()
+    assert main(["train", str(cfg), "--out", str(out), "--no-progress"]) == 2
+    assert "--resume continues it, --overwrite replaces it" in capsys.readouterr().err
+    assert records.read_bytes() == before
+    assert main(["train", str(cfg), "--out", str(out), "--no-progress", "--resume", "--overwrite"]) == 2
+    assert main(["train", str(cfg), "--out", str(out), "--no-progress", "--overwrite"]) == 0
+
+
+def test_out_problems_are_one_line_errors(tmp_path, capsys):
+    cfg = tmp_path / "exp.yaml"
+    cfg.write_text("name: x\nalgorithm: sarsa\nruns: 1\ntrials: 2\n")
+    a_file = tmp_path / "file"
+    a_file.write_text("")
+    for out, needle in ((str(a_file), "is a file"), ("", "--out must name a folder"),
+                        (str(a_file / "below"), "--out")):
+        assert main(["train", str(cfg), "--out", out, "--no-progress"]) == 2
+        err = capsys.readouterr().err
+        assert needle in err and err.count("\n") == 1, err
+
+
+def test_evaluate_refuses_tolerances_that_cannot_be_trusted(capsys):
+    for flag in (["--rtol", "1e300"], ["--rtol", "1e-300"], ["--substeps", "0"]):
+        assert main(["evaluate", "--system", "pendulum", "--w", "0.2", "--integrator", "dopri5", *flag]) == 2
+        assert capsys.readouterr().err.count("\n") == 1
