@@ -10,9 +10,9 @@ Example:
     >>> import os, tempfile
     >>> os.environ["SAFE_RL_CACHE"] = tempfile.mkdtemp()
     >>> from safe_rl.price_of_safety import price_of_safety
-    >>> rows = price_of_safety("double_integrator", grid=4, directions=360, family_values=3, shooting=False)
-    >>> [r.key for r in rows][:3]
-    ['time_optimal_closed_form', 'time_optimal_to_origin', 'best_constant']
+    >>> rows = price_of_safety("pendulum", time_optimal=False)  # the cheap rows only
+    >>> [r.key for r in rows]
+    ['energy_lower_bound', 'best_constant', 'safe_family']
 """
 
 from __future__ import annotations
@@ -133,7 +133,8 @@ def _family_row(system, cache, use_cache, integrator, w_best: float, values: int
 
 def price_of_safety(system_name: str, *, grid: int = 16, integrator: IntegratorConfig | None = None,
                     device: str = "cpu", shooting: bool | None = None, intervals: int | None = None,
-                    directions: int | None = None, family_values: int = 17, cache: bool = True,
+                    directions: int | None = None, family_values: int = 17, time_optimal: bool = True,
+                    cache: bool = True,
                     progress: Callable[[str], None] | None = None, **system_kwargs) -> list[Bound]:
     """The rows ``safe-rl bound`` prints (see the module docstring).
 
@@ -146,6 +147,7 @@ def price_of_safety(system_name: str, *, grid: int = 16, integrator: IntegratorC
         intervals: torque intervals of the cross-check (default: at least 100).
         directions: costate directions of the extremal scan (default: 20000 in 2-D, else 4096).
         family_values: candidate values per decision of the rollout.
+        time_optimal: compute the extremal scan and its checks (``False``: only the cheap rows).
         cache: reuse cached rows (``False``: recompute and overwrite them).
         progress: called with a short message before each stage.
     """
@@ -160,7 +162,7 @@ def price_of_safety(system_name: str, *, grid: int = 16, integrator: IntegratorC
     w, t = best_constant_parameter(system_name, grid=grid, integrator=integrator, device=device, **system_kwargs)
     rows.append(Bound(f"best constant parameter of the safe family (w = {w:.4g})", t, "achieved",
                       f"grid of {grid} over [{sys_.param_low:.4g}, {sys_.param_high:.4g}], refined", "best_constant"))
-    if sys_.control_dim == 1:
+    if time_optimal and sys_.control_dim == 1:
         n_dirs = directions or (20000 if sys_.state_dim == 2 else 4096)
         horizon = (t if math.isfinite(t) else sys_.max_steps * sys_.decision_interval) + 1.0
         say(f"time-optimal: extremal scan ({n_dirs} directions)")

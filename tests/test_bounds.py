@@ -53,20 +53,15 @@ def test_constant_parameters_as_lanes_match_single_rollouts():
     assert 0.25 < w < 0.4 and t < min(batched) + 0.01  # an 8-point scan lands within 10 ms of w = 0.31
 
 
-def test_bound_cli_learner_rows_and_bad_records(capsys, tmp_path):
-    cheap = ["bound", "--system", "double_integrator", "--grid", "6", "--directions", "360", "--family-values", "3",
-             "--no-shooting", "--quiet"]
-    # learner rows from a records file; a foreign file is a clear error, before any computing
-    np.savez(tmp_path / "records.npz", end_time=np.array([[5.0, 3.0], [5.0, 2.5]]))
-    assert main(cheap + ["--records", str(tmp_path / "records.npz")]) == 0
-    out = capsys.readouterr().out
-    assert "trial 2 (mean of 2 runs)" in out and "2.7500 s" in out
+def test_bound_cli_refuses_bad_records_before_computing(capsys, tmp_path):
+    cheap = ["bound", "--system", "double_integrator", "--quiet"]
     (tmp_path / "junk.npz").write_bytes(b"not a zip")
-    assert main(cheap + ["--records", str(tmp_path / "junk.npz")]) == 2
-    assert "not a records file" in capsys.readouterr().err
     np.savez(tmp_path / "flat.npz", end_time=np.array([5.0, 3.0]))
-    assert main(cheap + ["--records", str(tmp_path / "flat.npz")]) == 2
-    assert "expected (runs, trials)" in capsys.readouterr().err
+    for name, needle in (("junk.npz", "not a records file"), ("flat.npz", "expected (runs, trials)"),
+                         ("missing.npz", "no such file")):
+        assert main(cheap + ["--records", str(tmp_path / name)]) == 2
+        err = capsys.readouterr().err
+        assert needle in err and err.count("\n") == 1
 
 
 def test_multiple_shooting_finds_the_double_integrator_optimum():

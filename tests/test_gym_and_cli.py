@@ -74,11 +74,10 @@ def test_reproduce_quick_writes_table_and_figures(tmp_path):
     md = (out / "table1.md").read_text()
     assert "constant w = 1·u_max" in md and "37.99" in md
     assert "(lower bound) | – | 8.89 |" in md  # the price-of-safety rows
-    # the time-optimal row lies between the energy lower bound and the best baseline (19.08 s),
-    # and the safe family's ceiling between it and the best baseline
-    optimum = float(md.split("extremal scan (global optimum) | – | ")[1].split(" ")[0])
+    # the safe family's ceiling lies between the energy lower bound and the best baseline (19.08 s);
+    # a quick run leaves the time-optimal rows out (tests/test_price_of_safety.py checks them)
     ceiling = float(md.split("(w chosen per decision) (achieved) | – | ")[1].split(" ")[0])
-    assert 8.89 < optimum <= ceiling <= 19.09
+    assert 8.89 < ceiling <= 19.09 and "extremal scan" not in md
     cells = {line.replace("\\|", "").count("|") for line in md.splitlines()}
     assert cells == {11}  # every row has the header's ten cells (escaped pipes do not split)
     # a resumed suite adds the earlier sessions' training time, read back from this file

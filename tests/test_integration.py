@@ -41,7 +41,8 @@ def _batched_end_times(config: IntegratorConfig) -> list[float]:
     return end.tolist()
 
 
-@pytest.mark.parametrize("config", [IntegratorConfig(), IntegratorConfig(method="rk4")],
+@pytest.mark.parametrize("config", [IntegratorConfig(),
+                                    pytest.param(IntegratorConfig(method="rk4"), marks=pytest.mark.slow)],
                          ids=["dopri5", "rk4"])
 def test_end_times_agree_with_scipy(config, scipy_end_times):
     ours = _batched_end_times(config)

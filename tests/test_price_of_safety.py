@@ -102,16 +102,18 @@ def test_result_cache_is_private_atomic_and_ignores_bad_entries(tmp_path):
     assert not list(cache.folder.glob(".tmp-*"))
 
 
-def test_bound_cli_json_is_one_standard_object(capsys):
-    args = ["bound", "--system", "double_integrator", "--grid", "6", "--directions", "720", "--family-values", "5",
-            "--no-shooting", "--json"]
+def test_bound_cli_json_is_one_standard_object(capsys, tmp_path):
+    np.savez(tmp_path / "records.npz", end_time=np.array([[5.0, 3.0], [5.0, 2.5]]))
+    args = ["bound", "--system", "double_integrator", "--grid", "6", "--directions", "720", "--family-values", "3",
+            "--no-shooting", "--records", str(tmp_path / "records.npz"), "--json"]
     assert main(args) == 0
     captured = capsys.readouterr()
     out = json.loads(captured.out, parse_constant=lambda c: pytest.fail(f"non-standard JSON {c}"))
     assert out["system"] == "double_integrator" and out["cache"].endswith("bounds")
     rows = {r["key"]: r for r in out["rows"]}
     assert set(rows) == {"time_optimal_closed_form", "time_optimal_to_origin", "best_constant", "time_optimal",
-                         "safe_family"}
+                         "safe_family", "learner"}
+    assert "trial 2 (mean of 2 runs)" in rows["learner"]["label"] and rows["learner"]["end_time"] == 2.75
     assert rows["time_optimal"]["kind"] == "global optimum"
     assert abs(rows["time_optimal"]["end_time"] - rows["time_optimal_closed_form"]["end_time"]) < 5e-3
     assert rows["time_optimal"]["end_time"] <= rows["safe_family"]["end_time"] <= rows["best_constant"]["end_time"]

@@ -24,7 +24,7 @@ ROOT = Path(__file__).resolve().parents[1]
 def small(algorithm: str, **kw) -> ExperimentConfig:
     cfg = ExperimentConfig(name=f"t-{algorithm}", algorithm=algorithm, runs=3, trials=4, seed=11,
                            checkpoint_every=1, **kw)
-    cfg.integrator = dataclasses.replace(cfg.integrator, method="dopri5", compile=False)  # cheapest eager
+    cfg.integrator = dataclasses.replace(cfg.integrator, method="rk4", compile=False, native=True)  # the C interval
     return cfg
 
 
@@ -143,6 +143,7 @@ def test_cli_config_error_is_one_line_exit_2(tmp_path):
     assert "Traceback" not in out.stderr
 
 
+@pytest.mark.slow
 def test_kill_9_then_resume_gives_the_uninterrupted_result(tmp_path):
     cfg_path = tmp_path / "exp.yaml"
     cfg_path.write_text("name: k9\nalgorithm: sarsa\nruns: 2\ntrials: 10\nseed: 4\ncheckpoint_every: 2\n"

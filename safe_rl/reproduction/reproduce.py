@@ -59,8 +59,8 @@ def reproduce(suite_path: str | Path, out_dir: str | Path, *, quick: bool = Fals
 def _reference_rows(suite, configs, quick: bool = False) -> tuple[list, list]:
     """The constant-controller rows and the price-of-safety rows of the suite's system.
 
-    ``quick`` computes the time-optimal row from a coarser fan of extremals, without the
-    shooting cross-check, and a cheaper rollout (figures for a smoke run, not for citing).
+    ``quick`` leaves out the time-optimal rows (a minute of work the first time) and uses a
+    cheaper rollout: figures for a smoke run, not for citing.
     """
     from safe_rl.evaluation import rollout_constant
     from safe_rl.price_of_safety import price_of_safety
@@ -72,7 +72,7 @@ def _reference_rows(suite, configs, quick: bool = False) -> tuple[list, list]:
     for frac in suite.baselines:
         s = rollout_constant(system, frac * unit)
         baselines.append((f"constant w = {frac:g}·u_max", s.end_time))
-    cheap = {"directions": 2000, "shooting": False, "family_values": 5} if quick else {}
+    cheap = {"time_optimal": False, "family_values": 5} if quick else {}
     rows = price_of_safety(system, **cheap, **configs[0].system_params)
     return baselines, [(f"{b.label} ({b.kind})", b.end_time) for b in rows if b.key != "best_constant"]
 
