@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import stat
 import math
 
 import pytest
@@ -153,5 +154,69 @@ def test_an_unwritable_cache_folder_falls_back_to_a_temporary_one(monkeypatch, t
         step = NativeRK4(p.native_system(), 0.25, 40)
         w = torch.full((2, 1), 0.225, dtype=torch.float64)
         assert step(p.start_state(2), p.prepare_param(w)).x.shape == (2, 2)
+    finally:
+        native_mod.build.cache_clear()
+
+
+def _built_lib(tmp_path):
+    p = Pendulum()
+    NativeRK4(p.native_system(), 0.25, 40)
+    (lib,) = tmp_path.glob("rk4_*.so")
+    return p, lib
+
+
+def test_a_planted_library_is_never_loaded(monkeypatch, tmp_path, caplog):
+    """A foreign .so under the expected name (no matching digest record) is rebuilt elsewhere."""
+    monkeypatch.setenv("SAFE_RL_NATIVE_CACHE", str(tmp_path))
+    native_mod.build.cache_clear()
+    try:
+        p, lib = _built_lib(tmp_path)
+        # plant a library whose constructor would leave a mark if it ever ran
+        mark = tmp_path / "pwned"
+        src = tmp_path / "evil.c"
+        src.write_text('#include <stdio.h>\n__attribute__((constructor)) static void f(void) {'
+                       f' FILE *h = fopen("{mark}", "w"); if (h) fclose(h); }}\n'
+                       'void safe_rl_rk4_interval(void) {}\n')
+        import subprocess
+
+        subprocess.run(["cc", "-shared", "-fPIC", "-o", str(lib), str(src)], check=True)
+        native_mod.build.cache_clear()
+        with caplog.at_level(logging.WARNING):
+            step = NativeRK4(p.native_system(), 0.25, 40)
+        assert not mark.exists()  # its code never ran
+        assert "does not match the digest" in caplog.text
+        w = torch.full((2, 1), 0.225, dtype=torch.float64)
+        assert step(p.start_state(2), p.prepare_param(w)).x.shape == (2, 2)
+    finally:
+        native_mod.build.cache_clear()
+
+
+def test_a_cache_folder_others_can_write_is_not_used(monkeypatch, tmp_path, caplog):
+    shared = tmp_path / "shared"
+    shared.mkdir()
+    shared.chmod(0o777)
+    monkeypatch.setenv("SAFE_RL_NATIVE_CACHE", str(shared))
+    native_mod.build.cache_clear()
+    try:
+        with caplog.at_level(logging.WARNING):
+            NativeRK4(Pendulum().native_system(), 0.25, 40)
+        assert "writable by others" in caplog.text and not list(shared.iterdir())
+    finally:
+        native_mod.build.cache_clear()
+
+
+def test_a_library_changed_after_its_build_is_rebuilt(monkeypatch, tmp_path, caplog):
+    monkeypatch.setenv("SAFE_RL_NATIVE_CACHE", str(tmp_path))
+    native_mod.build.cache_clear()
+    try:
+        p, lib = _built_lib(tmp_path)
+        assert stat.S_IMODE(tmp_path.stat().st_mode) == 0o700
+        data = bytearray(lib.read_bytes())
+        data[-1] ^= 0xFF
+        lib.write_bytes(bytes(data))
+        native_mod.build.cache_clear()
+        with caplog.at_level(logging.WARNING):
+            NativeRK4(p.native_system(), 0.25, 40)
+        assert "does not match the digest" in caplog.text
     finally:
         native_mod.build.cache_clear()

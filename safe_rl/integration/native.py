@@ -10,17 +10,22 @@ system's C compiler (well under a second) into a cache folder and called through
 :mod:`safe_rl.integration.events` (tested to agree to rounding).
 
 The cache folder is ``$SAFE_RL_NATIVE_CACHE``, else ``$XDG_CACHE_HOME/safe_rl/native``, else
-``~/.cache/safe_rl/native`` (a folder under the system's temporary one if that cannot be
-created); a library is named by the hash of its source and flags, written
-to a temporary name and renamed, so concurrent workers never see a half-written file.
+``~/.cache/safe_rl/native``, created with owner-only permissions. It is used only if it is the
+user's own and writable by nobody else (otherwise, with a warning, a fresh private temporary
+folder is). A library is named by a digest of its source, the compiler's path and the flags,
+built under a temporary name, renamed into place with the SHA-256 of its bytes recorded beside
+it, and loaded only if it is private and matches that record: a library planted or changed in
+the cache is never loaded (it is rebuilt in a fresh private folder, with a warning).
 """
 
 from __future__ import annotations
 
 import ctypes
 import hashlib
+import logging
 import os
 import shutil
+import stat
 import subprocess
 import tempfile
 from dataclasses import dataclass
@@ -30,6 +35,8 @@ from pathlib import Path
 import torch
 
 from safe_rl.integration.events import IntervalResult
+
+log = logging.getLogger(__name__)
 
 KERNEL_SOURCE = Path(__file__).with_name("native") / "rk4_interval.c"
 CFLAGS = ("-O2", "-std=c99", "-fPIC", "-shared", "-fno-fast-math", "-ffp-contract=off")
@@ -69,32 +76,82 @@ def _compiler() -> str:
     raise NativeUnavailable("no C compiler found (set CC, or install gcc)")
 
 
-@lru_cache(maxsize=None)
-def build(source: str) -> ctypes.CDLL:
-    """Compile ``source`` (once per content; cached on disk) and load it."""
-    cc = _compiler()
-    digest = hashlib.sha256("\0".join((cc, *CFLAGS, source)).encode()).hexdigest()[:20]
+def _private(path: Path) -> bool:
+    """Owned by this user and writable by nobody else (what a cache folder or file must be)."""
+    if not hasattr(os, "geteuid"):  # no ownership to check (Windows): accept
+        return True
+    st = path.stat()
+    return st.st_uid == os.geteuid() and not st.st_mode & (stat.S_IWGRP | stat.S_IWOTH)
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _cache_folder() -> Path:
+    """The cache folder, created private; a fresh private temporary one if it is not the user's own."""
     folder = cache_dir()
     try:
-        folder.mkdir(parents=True, exist_ok=True)
-    except OSError:  # e.g. a read-only home: build under the system's temporary folder instead
-        folder = Path(tempfile.gettempdir()) / f"safe_rl_native_{os.getuid() if hasattr(os, 'getuid') else 0}"
-        folder.mkdir(parents=True, exist_ok=True)
+        folder.mkdir(parents=True, exist_ok=True, mode=0o700)
+        if _private(folder):
+            return folder
+        why = "it is not owned by this user or is writable by others"
+    except OSError as err:  # e.g. a read-only home
+        why = f"it cannot be created ({err.strerror})"
+    fresh = Path(tempfile.mkdtemp(prefix="safe_rl_native_"))  # 0o700, unique, this user's
+    log.warning("native kernel cache %s is not used: %s; building in %s", folder, why, fresh)
+    return fresh
+
+
+def _verified(lib: Path) -> bool:
+    """A cached library is loaded only if it is private and matches the digest recorded at build."""
+    record = lib.with_suffix(".sha256")
+    try:
+        return (_private(lib) and _private(record)
+                and record.read_text().strip() == _sha256(lib))
+    except OSError:
+        return False
+
+
+def _compile(cc: str, source: str, folder: Path, lib: Path) -> None:
+    """Build ``source`` into ``lib`` and record its digest beside it, both renamed into place."""
+    with tempfile.TemporaryDirectory(dir=folder) as tmp:
+        src = Path(tmp) / "kernel.c"
+        src.write_text(source)
+        out = Path(tmp) / lib.name
+        proc = subprocess.run([cc, *CFLAGS, "-o", str(out), str(src), "-lm"], capture_output=True,
+                              text=True, check=False)
+        if proc.returncode != 0:
+            raise NativeUnavailable(f"{cc} failed to build the native RK4 kernel:\n{proc.stderr.strip()}")
+        os.chmod(out, 0o700)
+        record = Path(tmp) / lib.with_suffix(".sha256").name
+        record.write_text(_sha256(out))
+        os.replace(out, lib)  # atomic: another process sees the old state or the whole file
+        os.replace(record, lib.with_suffix(".sha256"))
+
+
+@lru_cache(maxsize=None)
+def build(source: str) -> ctypes.CDLL:
+    """Compile ``source`` (once per content; cached on disk, verified before loading) and load it."""
+    cc = _compiler()
+    resolved = shutil.which(cc) or cc
+    digest = hashlib.sha256("\0".join((resolved, *CFLAGS, source)).encode()).hexdigest()[:24]
+    folder = _cache_folder()
     lib = folder / f"rk4_{digest}.so"
-    if not lib.is_file():
-        with tempfile.TemporaryDirectory(dir=folder) as tmp:
-            src = Path(tmp) / "kernel.c"
-            src.write_text(source)
-            out = Path(tmp) / lib.name
-            proc = subprocess.run([cc, *CFLAGS, "-o", str(out), str(src), "-lm"], capture_output=True,
-                                  text=True, check=False)
-            if proc.returncode != 0:
-                raise NativeUnavailable(f"{cc} failed to build the native RK4 kernel:\n{proc.stderr.strip()}")
-            os.replace(out, lib)  # atomic: another process sees the old state or the whole file
+    if lib.exists() and not _verified(lib):
+        log.warning("native kernel %s does not match the digest recorded when it was built (or is not "
+                    "private); rebuilding it in a fresh private folder", lib)
+        folder = Path(tempfile.mkdtemp(prefix="safe_rl_native_"))
+        lib = folder / lib.name
+    if not lib.exists():
+        _compile(resolved, source, folder, lib)
+        if not _verified(lib):  # another process replaced it in between: build a private copy
+            folder = Path(tempfile.mkdtemp(prefix="safe_rl_native_"))
+            lib = folder / lib.name
+            _compile(resolved, source, folder, lib)
     try:
         dll = ctypes.CDLL(str(lib))
-    except OSError as err:  # e.g. a truncated file left by a crash elsewhere
-        lib.unlink(missing_ok=True)
+    except OSError as err:
         raise NativeUnavailable(f"could not load {lib}: {err}") from err
     fn = dll.safe_rl_rk4_interval
     fn.restype = None
