@@ -215,3 +215,57 @@ def _running(pid: int) -> bool:
             return f.read().rsplit(")", 1)[1].split()[0] != "Z"
     except FileNotFoundError:
         return False
+
+
+def _checkpointed(tmp_path):
+    cfg = small("sarsa")
+    ckpt = tmp_path / "c.pt"
+    train(cfg, checkpoint=ckpt, progress=False, max_env_steps=30)
+    return cfg, ckpt
+
+
+@pytest.mark.parametrize("alteration,needle", [
+    (lambda p: p["trial"].fill_(99), "trial counters leave"),
+    (lambda p: p["trial"].__setitem__(0, -1), "trial counters leave"),
+    (lambda p: p.__setitem__("trial", p["trial"][:2]), "trial counters are not"),
+    (lambda p: p.pop("acc"), "lacks"),
+    (lambda p: p["records"].__setitem__("end_time", p["records"]["end_time"][:, :2]), "records.end_time"),
+    (lambda p: p["records"].__setitem__("steps", p["records"]["steps"].double()), "records.steps"),
+    (lambda p: next(iter(p["networks"].values()))["weight"].fill_(float("nan")), "weights are not finite"),
+    (lambda p: p.__setitem__("generator", torch.zeros(3, dtype=torch.uint8)), "does not fit"),
+    (lambda p: p.__setitem__("env_steps", -5), "step count"),
+])
+def test_a_checkpoint_with_altered_content_is_refused(tmp_path, alteration, needle):
+    """Altered and re-digested (what a careless edit or a bug would write): the schema refuses it."""
+    from safe_rl.training.checkpoint import content_digest
+
+    cfg, ckpt = _checkpointed(tmp_path)
+    data = torch.load(ckpt, weights_only=True)
+    alteration(data["payload"])
+    data["digest"] = content_digest(data["payload"])
+    torch.save(data, ckpt)
+    with pytest.raises(CheckpointError, match=needle):
+        train(cfg, checkpoint=ckpt, resume=True, progress=False)
+
+
+def test_byte_flips_in_a_checkpoint_are_refused_or_harmless(tmp_path):
+    """Every single-byte flip either fails to load with a clear error or leaves the content intact."""
+    from safe_rl.training.checkpoint import content_digest
+
+    cfg, ckpt = _checkpointed(tmp_path)
+    good = ckpt.read_bytes()
+    original = content_digest(load_checkpoint(ckpt, fingerprint(cfg)))
+    gen = torch.Generator().manual_seed(0)
+    refused = harmless = 0
+    for pos in torch.randint(0, len(good), (150,), generator=gen).tolist():
+        flipped = bytearray(good)
+        flipped[pos] ^= 0xFF
+        ckpt.write_bytes(bytes(flipped))
+        try:
+            payload = load_checkpoint(ckpt, fingerprint(cfg))
+        except CheckpointError:
+            refused += 1
+            continue
+        assert content_digest(payload) == original, f"byte {pos} changed the state silently"
+        harmless += 1
+    assert refused > 100 and refused + harmless == 150

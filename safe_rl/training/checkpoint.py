@@ -3,29 +3,57 @@
 A checkpoint is a nested dict of tensors, numbers and strings saved with ``torch.save`` and read
 back with ``torch.load(..., weights_only=True)``, so a file from elsewhere cannot execute code.
 It is written to a temporary file and renamed, so an interrupted write never leaves a half file
-in place of the last good one.
+in place of the last good one. It carries a SHA-256 digest of its content (every key, every
+tensor's dtype, shape and bytes), checked on load: a damaged or altered file is refused with a
+clear message instead of resuming from a silently changed state.
 """
 
 from __future__ import annotations
 
+import hashlib
 import os
 from pathlib import Path
 
 import torch
 
-FORMAT = "safe_rl.checkpoint/1"
+FORMAT = "safe_rl.checkpoint/2"
 
 
 class CheckpointError(RuntimeError):
     """A checkpoint is missing, corrupt, foreign, or belongs to another experiment."""
 
 
+def content_digest(payload) -> str:
+    """SHA-256 over a nested structure of dicts, lists, tensors, numbers and strings."""
+    h = hashlib.sha256()
+
+    def walk(obj) -> None:
+        if isinstance(obj, dict):
+            h.update(b"{%d" % len(obj))
+            for key in sorted(obj, key=str):
+                h.update(b"k" + repr(key).encode())
+                walk(obj[key])
+        elif isinstance(obj, (list, tuple)):
+            h.update(b"[%d" % len(obj))
+            for item in obj:
+                walk(item)
+        elif isinstance(obj, torch.Tensor):
+            t = obj.detach().cpu().contiguous()
+            h.update(f"t{t.dtype}{tuple(t.shape)}".encode())
+            h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
+        else:
+            h.update(b"v" + repr(obj).encode())
+
+    walk(payload)
+    return h.hexdigest()
+
+
 def save_checkpoint(path: str | Path, payload: dict) -> None:
-    """Atomically write ``payload`` (tensors, numbers, strings, nested dicts/lists)."""
+    """Atomically write ``payload`` (tensors, numbers, strings, nested dicts/lists) with its digest."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
-    torch.save({"format": FORMAT, **payload}, tmp)
+    torch.save({"format": FORMAT, "digest": content_digest(payload), "payload": payload}, tmp)
     os.replace(tmp, path)
 
 
@@ -41,6 +69,10 @@ def load_checkpoint(path: str | Path, fingerprint: str) -> dict:
     if not isinstance(data, dict) or data.get("format") != FORMAT:
         raise CheckpointError(f"{path}: not a safe_rl checkpoint (format {data.get('format')!r})"
                               if isinstance(data, dict) else f"{path}: not a safe_rl checkpoint")
-    if data.get("fingerprint") != fingerprint:
+    payload = data.get("payload")
+    if not isinstance(payload, dict) or data.get("digest") != content_digest(payload):
+        raise CheckpointError(f"{path}: its content does not match its digest (the file was damaged or altered); "
+                              "refusing to resume")
+    if payload.get("fingerprint") != fingerprint:
         raise CheckpointError(f"{path}: written by a different experiment config; refusing to resume")
-    return data
+    return payload
