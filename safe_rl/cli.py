@@ -172,12 +172,12 @@ def _plot(args: argparse.Namespace) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser (exposed for the docs and the tests)."""
-    from safe_rl.systems import SYSTEMS
+    systems = "a registered system: pendulum, double_integrator, cart_pole, or your own"
 
     parser = argparse.ArgumentParser(prog="safe-rl", description="Safe RL with control Lyapunov functions.")
     sub = parser.add_subparsers(dest="command", required=True)
     ev = sub.add_parser("evaluate", help="roll out a constant-parameter base controller from the start state")
-    ev.add_argument("--system", default="pendulum", choices=sorted(SYSTEMS))
+    ev.add_argument("--system", default="pendulum", metavar="NAME", help=systems)
     ev.add_argument("--w", type=float, required=True, help="controller parameter the agent sends every step")
     ev.add_argument("--integrator", default="dopri5", choices=("dopri5", "rk4"))
     ev.add_argument("--rtol", type=float, default=1e-6, help="dopri5 relative tolerance")
@@ -208,7 +208,7 @@ def build_parser() -> argparse.ArgumentParser:
     rp.set_defaults(func=_reproduce)
 
     bd = sub.add_parser("bound", help="the price of safety: time-optimal bound against the safe controllers")
-    bd.add_argument("--system", default="pendulum", choices=sorted(SYSTEMS))
+    bd.add_argument("--system", default="pendulum", metavar="NAME", help=systems)
     bd.add_argument("--grid", type=int, default=16, help="constant parameters scanned (then refined)")
     bd.add_argument("--records", nargs="*", default=[], metavar="NPZ",
                     help="records.npz files of safe-rl train: add each learner's last-trial end-time")
@@ -239,8 +239,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the console script; returns the exit status."""
-    from safe_rl.training.checkpoint import CheckpointError
-    from safe_rl.training.loop import NonFiniteStateError
+    from safe_rl.errors import CheckpointError, NonFiniteStateError
 
     args = build_parser().parse_args(argv)
     try:

@@ -109,3 +109,14 @@ def test_plot_cli_writes_a_learning_curve(tmp_path, capsys):
     junk.write_text("no")
     assert main(["plot", str(junk), "--out", str(png)]) == 2
     assert "not a records file" in capsys.readouterr().err
+
+
+def test_help_and_argument_errors_import_no_torch():
+    """`safe-rl --help` answers at once: neither the CLI nor `import safe_rl` loads torch."""
+    code = ("import sys, safe_rl, safe_rl.cli, gymnasium\n"
+            "assert 'safe_rl/Pendulum-v0' in gymnasium.registry\n"
+            "try:\n    safe_rl.cli.main(['--help'])\nexcept SystemExit as e:\n    assert e.code == 0\n"
+            "try:\n    safe_rl.cli.main(['evaluate', '--w', 'abc'])\nexcept SystemExit as e:\n    assert e.code == 2\n"
+            "assert 'torch' not in sys.modules, 'torch was imported'\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr

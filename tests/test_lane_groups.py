@@ -49,7 +49,7 @@ def test_a_resumed_group_equals_the_uninterrupted_one(tmp_path):
     for i, stop in enumerate((first_done // 2, first_done + 5)):
         ckpt = tmp_path / f"group{i}.pt"
         train_lanes(configs, checkpoint=ckpt, progress=False, max_env_steps=stop)
-        assert ("finished" in torch.load(ckpt, weights_only=True)) == (stop > first_done)
+        assert ("finished" in torch.load(ckpt, weights_only=True)["payload"]) == (stop > first_done)
         resumed = train_lanes(configs, checkpoint=ckpt, resume=True, progress=False)
         for a, b in zip(full, resumed):
             _equal(a.records, b.records)

@@ -10,6 +10,7 @@ import numpy as np
 import torch
 
 from safe_rl.envs.factory import make_env
+from safe_rl.gym_registration import register_gym_envs  # noqa: F401  (the one definition)
 
 
 class GymCLFEnv(gym.Env):
@@ -64,8 +65,3 @@ class GymCLFEnv(gym.Env):
         return obs
 
 
-def register_gym_envs() -> None:
-    """Register ``safe_rl/Pendulum-v0`` (idempotent)."""
-    if "safe_rl/Pendulum-v0" not in gym.registry:
-        gym.register(id="safe_rl/Pendulum-v0", entry_point="safe_rl.envs.gym_adapter:GymCLFEnv",
-                     kwargs={"system": "pendulum"})

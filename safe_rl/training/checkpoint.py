@@ -19,8 +19,7 @@ import torch
 FORMAT = "safe_rl.checkpoint/2"
 
 
-class CheckpointError(RuntimeError):
-    """A checkpoint is missing, corrupt, foreign, or belongs to another experiment."""
+from safe_rl.errors import CheckpointError  # noqa: E402  (re-exported here)
 
 
 def content_digest(payload) -> str:

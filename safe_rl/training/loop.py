@@ -24,6 +24,7 @@ from tensordict import TensorDict
 
 from safe_rl.envs.factory import make_env
 from safe_rl.envs.lean_step import LeanStep
+from safe_rl.errors import NonFiniteStateError
 from safe_rl.modules.exploration import LaneGenerators
 from safe_rl.training.agents import Agent, build_agent
 from safe_rl.training.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
@@ -34,10 +35,6 @@ from safe_rl.training.records import TrialRecords
 log = logging.getLogger(__name__)
 
 ACCUMULATORS = ("ret", "violations", "corrections", "w_sum", "steps")
-
-
-class NonFiniteStateError(RuntimeError):
-    """A lane's state, applied parameter or ``L`` became NaN or infinite during training."""
 
 
 @dataclass
