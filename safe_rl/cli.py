@@ -158,7 +158,11 @@ def _plot(args: argparse.Namespace) -> int:
             refs.append((label, float(value)))
         except ValueError:
             raise ValueError(f"--ref expects LABEL=SECONDS, got {item!r}") from None
-    path = Path(args.records)
+    path, out = Path(args.records), Path(args.out)
+    if out.exists() and not args.overwrite:
+        raise ValueError(f"--out {out} exists; --overwrite replaces it")
+    if not out.parent.is_dir():
+        raise ValueError(f"--out {out}: no folder {out.parent}")
     try:
         records = TrialRecords.load_npz(path)
     except (OSError, KeyError, ValueError) as err:
@@ -230,6 +234,7 @@ def build_parser() -> argparse.ArgumentParser:
     pl = sub.add_parser("plot", help="learning curve (min/mean/max end-time per trial) of a records file")
     pl.add_argument("records", help="records.npz written by safe-rl train")
     pl.add_argument("--out", required=True, help="PNG to write")
+    pl.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
     pl.add_argument("--title", default=None)
     pl.add_argument("--ref", action="append", default=[], metavar="LABEL=SECONDS",
                     help="a horizontal reference line (repeatable), e.g. 'best constant w=2.91'")

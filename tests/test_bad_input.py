@@ -128,3 +128,56 @@ def test_evaluate_refuses_tolerances_that_cannot_be_trusted(capsys):
     for flag in (["--rtol", "1e300"], ["--rtol", "1e-300"], ["--substeps", "0"]):
         assert main(["evaluate", "--system", "pendulum", "--w", "0.2", "--integrator", "dopri5", *flag]) == 2
         assert capsys.readouterr().err.count("\n") == 1
+
+
+def _records_variants(tmp_path):
+    """(name, writer) pairs of malformed records files."""
+    import zipfile
+
+    import numpy as np
+
+    good = {"end_time": np.ones((2, 3)), "ret": np.ones((2, 3)), "mean_w": np.ones((2, 3)),
+            "steps": np.ones((2, 3), np.int64), "violations": np.zeros((2, 3), np.int64),
+            "corrections": np.zeros((2, 3), np.int64), "truncated": np.zeros((2, 3), bool),
+            "last_trial_w": np.ones((2, 5))}
+
+    def npz(**changes):
+        data = {**good, **changes}
+        return lambda p: np.savez(p, **{k: v for k, v in data.items() if v is not None})
+
+    def bomb(p):  # a small file that unpacks to 2 GB of zeros
+        with zipfile.ZipFile(p, "w", zipfile.ZIP_DEFLATED) as z:
+            with z.open("end_time.npy", "w", force_zip64=True) as fh:
+                chunk = bytes(1 << 24)
+                for _ in range(128):
+                    fh.write(chunk)
+
+    return [
+        ("empty", lambda p: p.write_bytes(b"")),
+        ("text", lambda p: p.write_text("not a zip")),
+        ("truncated", lambda p: (npz()(p), p.write_bytes(p.read_bytes()[:200]))),
+        ("npy", lambda p: np.save(p.with_suffix(".npy"), np.ones(3)) or p.write_bytes(
+            p.with_suffix(".npy").read_bytes())),
+        ("missing field", npz(ret=None)),
+        ("1-D", npz(end_time=np.ones(3))),
+        ("zero trials", npz(end_time=np.ones((2, 0)))),
+        ("zero runs", npz(end_time=np.ones((0, 3)))),
+        ("strings", npz(end_time=np.array([["a", "b", "c"]] * 2))),
+        ("int end_time", npz(end_time=np.ones((2, 3), np.int64))),
+        ("shape mismatch", npz(steps=np.ones((2, 4), np.int64))),
+        ("float steps", npz(steps=np.ones((2, 3)))),
+        ("bad last_trial_w", npz(last_trial_w=np.ones((3, 5)))),
+        ("zip bomb", bomb),
+    ]
+
+
+def test_bad_records_are_one_line_errors(tmp_path, capsys):
+    cases = _records_variants(tmp_path)
+    for i, (name, write) in enumerate(cases):
+        path = tmp_path / f"r{i}.npz"
+        write(path)
+        png = tmp_path / f"r{i}.png"
+        assert main(["plot", str(path), "--out", str(png)]) == 2, name
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and str(path) in err and "not a records file" in err, (name, err)
+        assert not png.exists(), name

@@ -107,8 +107,13 @@ def test_plot_cli_writes_a_learning_curve(tmp_path, capsys):
     assert "LABEL=SECONDS" in capsys.readouterr().err
     junk = tmp_path / "junk.npz"
     junk.write_text("no")
-    assert main(["plot", str(junk), "--out", str(png)]) == 2
+    assert main(["plot", str(junk), "--out", str(png), "--overwrite"]) == 2
     assert "not a records file" in capsys.readouterr().err
+    before = png.read_bytes()
+    assert main(["plot", str(path), "--out", str(png)]) == 2  # an existing file is kept
+    assert "--overwrite replaces it" in capsys.readouterr().err and png.read_bytes() == before
+    assert main(["plot", str(path), "--out", str(tmp_path / "missing" / "c.png")]) == 2
+    assert "no folder" in capsys.readouterr().err
 
 
 def test_help_and_argument_errors_import_no_torch():

@@ -8,6 +8,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+#: the most a records file may unpack to (1000 trials × 20 runs is about 1 MB)
+MAX_RECORDS_BYTES = 1 << 30
 FLOAT_FIELDS = ("end_time", "ret", "mean_w")
 INT_FIELDS = ("steps", "violations", "corrections")
 BOOL_FIELDS = ("truncated",)
@@ -58,9 +60,29 @@ class TrialRecords:
 
     @classmethod
     def load_npz(cls, path: str | Path) -> TrialRecords:
-        """Read a file written by :meth:`save_npz` (no pickles)."""
-        with np.load(path, allow_pickle=False) as data:
-            return cls(**{f.name: torch.from_numpy(data[f.name]) for f in fields(cls)})
+        """Read a file written by :meth:`save_npz` (no pickles).
+
+        Raises ``ValueError`` naming the problem for anything else: not an npz archive, a field
+        missing or of the wrong kind or shape, or more than :data:`MAX_RECORDS_BYTES` unpacked.
+        """
+        import zipfile
+
+        try:
+            data = np.load(path, allow_pickle=False)
+            if not isinstance(data, np.lib.npyio.NpzFile):
+                raise ValueError("a single array, not an npz archive of fields")
+            with data:
+                unpacked = sum(info.file_size for info in data.zip.infolist())
+                if unpacked > MAX_RECORDS_BYTES:
+                    raise ValueError(f"unpacks to {unpacked:,} bytes, more than the {MAX_RECORDS_BYTES:,} allowed")
+                missing = [f.name for f in fields(cls) if f.name not in data.files]
+                if missing:
+                    raise ValueError(f"missing {missing}")
+                arrays = {f.name: data[f.name] for f in fields(cls)}
+        except (zipfile.BadZipFile, EOFError) as err:
+            raise ValueError(f"not an npz archive ({err})") from None
+        _check_schema(arrays)
+        return cls(**{k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in arrays.items()})
 
     def summary(self) -> dict[str, float]:
         """Last-trial statistics over the runs, and totals over all trials."""
@@ -74,3 +96,19 @@ class TrialRecords:
             "truncated_all": int(self.truncated.sum()), "violations": int(self.violations.sum()),
             "corrections": int(self.corrections.sum()), "steps": int(self.steps.sum()),
         }
+
+
+def _check_schema(arrays: dict[str, np.ndarray]) -> None:
+    """Every per-trial field ``(runs, trials)`` of its kind; ``last_trial_w`` ``(runs, steps)`` float."""
+    shape = arrays["end_time"].shape
+    if len(shape) != 2 or shape[0] < 1 or shape[1] < 1:
+        raise ValueError(f"end_time has shape {shape}, expected (runs, trials) with at least one of each")
+    kinds = {**{k: "f" for k in FLOAT_FIELDS}, **{k: "iu" for k in INT_FIELDS}, **{k: "b" for k in BOOL_FIELDS}}
+    for key, kind in kinds.items():
+        a = arrays[key]
+        if a.shape != shape or a.dtype.kind not in kind:
+            raise ValueError(f"{key} is {a.dtype} of shape {a.shape}, expected {shape} like end_time "
+                             f"({'float' if kind == 'f' else 'integer' if kind == 'iu' else 'bool'})")
+    w = arrays["last_trial_w"]
+    if w.ndim != 2 or w.shape[0] != shape[0] or w.dtype.kind != "f":
+        raise ValueError(f"last_trial_w is {w.dtype} of shape {w.shape}, expected float ({shape[0]}, steps)")
