@@ -75,7 +75,13 @@ def hamiltonian_field(system: ControlAffineSystem, x: torch.Tensor, p: torch.Ten
         if u is None:
             u = _bang(s.detach(), low, high)
         xdot = system.f(xg) + (g @ u.unsqueeze(-1)).squeeze(-1)
-        (dh_dx,) = torch.autograd.grad((p * xdot).sum(), xg)
+        h = (p * xdot).sum()
+        if h.requires_grad:
+            (dh_dx,) = torch.autograd.grad(h, xg, allow_unused=True)
+        else:  # dynamics that do not depend on the state (e.g. ẋ = u): the costate is constant
+            dh_dx = None
+    if dh_dx is None:
+        dh_dx = torch.zeros_like(x)
     return xdot.detach(), -dh_dx, s.detach()
 
 
@@ -220,12 +226,13 @@ def time_optimal_by_extremals(system: ControlAffineSystem, *, directions: int = 
     finite = np.isfinite(entry)
     if not finite.any():
         return ExtremalResult(math.inf, [], [], [], math.inf, len(dirs), exhaustive, 0)
-    # spacing of the fan: the grid step in 2-D, the typical distance between samples otherwise
-    spacing = 2 * math.pi / len(dirs) if system.state_dim == 2 else len(dirs) ** (-1 / (system.state_dim - 1))
     centres = [dirs[i] for i in _basins(entry, basins)]
     candidates = [float(entry[i]) for i in _basins(entry, basins)]
-    half_width = 8 * spacing
-    for level in (1, 2):
+    # spacing of the fan: the grid step in 2-D, the typical distance between samples otherwise
+    # (a 1-D costate has only the two directions ±1: nothing to sharpen)
+    n = system.state_dim
+    half_width = 8 * (2 * math.pi / len(dirs) if n == 2 else len(dirs) ** (-1 / max(n - 1, 1)))
+    for level in (1, 2) if n > 1 else ():
         fan = torch.cat([_neighbours(c, half_width, zoom) for c in centres])
         t_fan = scan_extremals(system, fan, min(horizon, min(candidates) + 1.0), step / 2)
         t_fan = t_fan.numpy().reshape(len(centres), zoom)

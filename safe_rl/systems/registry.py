@@ -16,11 +16,55 @@ def register_system(name: str, factory: Callable[..., ControlAffineSystem]) -> N
     SYSTEMS[name] = factory
 
 
+#: installed packages offer systems under this entry-point group: ``name = "package.module:Class"``
+ENTRY_POINT_GROUP = "safe_rl.systems"
+
+
+def resolve_system(name: str) -> Callable[..., ControlAffineSystem]:
+    """The factory for ``name``, registering it on first use if it is not registered yet.
+
+    ``name`` is a registered name (``"pendulum"``), an ``"package.module:ClassName"`` to import
+    (the module must be importable; the class is registered under that string), or the name of
+    an entry point in the group :data:`ENTRY_POINT_GROUP` of an installed package.
+    """
+    if not isinstance(name, str) or not name:
+        raise ValueError(f"a system name must be a non-empty string, got {name!r}")
+    if name in SYSTEMS:
+        return SYSTEMS[name]
+    if ":" in name:
+        factory = _import_factory(name, name)
+    else:
+        from importlib.metadata import entry_points
+
+        found = [ep for ep in entry_points(group=ENTRY_POINT_GROUP) if ep.name == name]
+        if not found:
+            raise ValueError(f"unknown system {name!r}; known systems: {', '.join(sorted(SYSTEMS))}, an installed "
+                             f"package's '{ENTRY_POINT_GROUP}' entry point, or 'package.module:ClassName'")
+        factory = _import_factory(found[0].value, name)
+    register_system(name, factory)
+    return factory
+
+
+def _import_factory(target: str, name: str) -> Callable[..., ControlAffineSystem]:
+    import importlib
+
+    module_name, _, attr = target.partition(":")
+    try:
+        obj = getattr(importlib.import_module(module_name), attr)
+    except ImportError as err:
+        raise ValueError(f"system {name!r}: cannot import module {module_name!r} ({err})") from None
+    except AttributeError:
+        raise ValueError(f"system {name!r}: module {module_name!r} has no {attr!r}") from None
+    if not (isinstance(obj, type) and issubclass(obj, ControlAffineSystem)) and not callable(obj):
+        raise ValueError(f"system {name!r}: {target} is not a ControlAffineSystem class or factory")
+    if isinstance(obj, type) and not issubclass(obj, ControlAffineSystem):
+        raise ValueError(f"system {name!r}: {target} is not a subclass of ControlAffineSystem")
+    return obj
+
+
 def make_system(name: str, **kwargs) -> ControlAffineSystem:
-    """Build a registered system by name; unknown names list the known ones."""
-    if name not in SYSTEMS:
-        raise ValueError(f"unknown system {name!r}; known systems: {', '.join(sorted(SYSTEMS))}")
-    return SYSTEMS[name](**kwargs)
+    """Build a system by name (see :func:`resolve_system`); unknown names list the known ones."""
+    return resolve_system(name)(**kwargs)
 
 
 def _register_builtins() -> None:

@@ -82,7 +82,7 @@ class ExperimentConfig:
 
     name: str = "experiment"
     algorithm: Literal["sarsa", "cacla"] = "cacla"
-    system: str = "pendulum"
+    system: str = "pendulum"  # a registered name, "package.module:ClassName", or a safe_rl.systems entry point
     system_params: dict[str, Any] = field(default_factory=dict)  # overrides of the system's constructor
     runs: int = 20  # independent runs, trained as lanes of one batched env
     trials: int = 1000  # trials per run; the last one is greedy
@@ -108,9 +108,12 @@ class ExperimentConfig:
         _check(self.checkpoint_every >= 1, "checkpoint_every", "must be >= 1")
         _check(self.paper_end_time is None or (math.isfinite(self.paper_end_time) and self.paper_end_time > 0),
                "paper_end_time", "must be a finite number > 0")
-        from safe_rl.systems.registry import SYSTEMS, make_system
+        from safe_rl.systems.registry import make_system, resolve_system
 
-        _check(self.system in SYSTEMS, "system", f"must be one of {sorted(SYSTEMS)}")
+        try:
+            resolve_system(self.system)
+        except ValueError as err:
+            raise ValueError(f"system: {err}") from None
         for name in ("integrator", "rbf", "sarsa", "cacla"):
             try:
                 getattr(self, name).validate()

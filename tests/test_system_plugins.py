@@ -1,0 +1,109 @@
+"""Systems defined outside the package reach every entry point: 'module:Class' and entry points."""
+
+from __future__ import annotations
+
+import json
+import textwrap
+
+import pytest
+
+from safe_rl.cli import main
+from safe_rl.systems.registry import SYSTEMS, resolve_system
+
+PLUGIN = textwrap.dedent('''
+    import torch
+    from safe_rl import ControlAffineSystem
+
+    class Cart1D(ControlAffineSystem):
+        """x' = u, |u| <= 1, L = x^2/2, goal |x| <= 0.05; kappa(x, w) = -clip(w x, +-1)."""
+
+        state_names = ("x",)
+        periods = (None,)
+        decision_interval = 0.25
+        max_steps = 200
+        feature_box = ((-2.0, 2.0),)
+
+        def f(self, x):
+            return torch.zeros_like(x)
+
+        def g(self, x):
+            return torch.ones_like(x).unsqueeze(-1)
+
+        @property
+        def control_low(self):
+            return torch.tensor([-1.0], dtype=torch.float64)
+
+        @property
+        def control_high(self):
+            return torch.tensor([1.0], dtype=torch.float64)
+
+        def lyapunov(self, x):
+            return 0.5 * x[..., 0] ** 2
+
+        def lyapunov_grad(self, x):
+            return x.clone()
+
+        def goal_event(self, x):
+            return x[..., 0] ** 2 - 0.05 ** 2
+
+        @property
+        def param_low(self):
+            return 0.5
+
+        @property
+        def param_high(self):
+            return 4.0
+
+        def controller(self, x, w):
+            return (-w * x).clamp(-1.0, 1.0)
+
+        def start_state(self, batch, *, dtype=torch.float64, device="cpu"):
+            return torch.ones(batch, 1, dtype=dtype, device=device)
+
+    NOT_A_SYSTEM = 3
+''')
+
+
+@pytest.fixture
+def plugin(tmp_path, monkeypatch):
+    (tmp_path / "my_plugin_systems.py").write_text(PLUGIN)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    yield "my_plugin_systems:Cart1D"
+    for name in [n for n in SYSTEMS if n.startswith("my_plugin") or n == "cart1d_ep"]:
+        SYSTEMS.pop(name)
+
+
+def test_module_class_name_trains_evaluates_and_bounds(plugin, tmp_path, capsys):
+    cfg = tmp_path / "exp.yaml"
+    cfg.write_text(f"name: plug\nalgorithm: cacla\nsystem: '{plugin}'\nruns: 2\ntrials: 3\ngamma: 0.9\n"
+                   "rbf: {centers: [9]}\nintegrator: {method: rk4, substeps: 8, chunk: 8, compile: false}\n")
+    assert main(["train", str(cfg), "--out", str(tmp_path / "runs"), "--no-progress", "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["violations"] == 0 and summary["runs"] == 2
+    assert main(["evaluate", "--system", plugin, "--w", "2.0", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["end_time"] > 0
+    assert main(["bound", "--system", plugin, "--grid", "3", "--directions", "4", "--family-values", "2",
+                 "--quiet", "--json"]) == 0
+    rows = {r["key"]: r for r in json.loads(capsys.readouterr().out)["rows"]}
+    assert rows["safe_family"]["end_time"] <= rows["best_constant"]["end_time"]
+
+
+def test_entry_point_systems_are_found(plugin, tmp_path, monkeypatch):
+    dist = tmp_path / "my_plugin_dist-1.0.dist-info"
+    dist.mkdir()
+    (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: my-plugin-dist\nVersion: 1.0\n")
+    (dist / "entry_points.txt").write_text(f"[safe_rl.systems]\ncart1d_ep = {plugin}\n")
+    factory = resolve_system("cart1d_ep")
+    assert factory.__name__ == "Cart1D" and "cart1d_ep" in SYSTEMS
+
+
+@pytest.mark.parametrize("name,needle", [
+    ("nowhere_module_xyz:Thing", "cannot import module"),
+    ("my_plugin_systems:Missing", "has no 'Missing'"),
+    ("my_plugin_systems:NOT_A_SYSTEM", "not a ControlAffineSystem"),
+    ("not_registered_anywhere", "unknown system"),
+])
+def test_bad_system_names_are_one_line_errors(plugin, name, needle, capsys):
+    assert main(["evaluate", "--system", name, "--w", "1.0"]) == 2
+    err = capsys.readouterr().err
+    assert needle in err and err.count("\n") == 1
