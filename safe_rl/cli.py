@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import sys
@@ -51,6 +52,13 @@ def _train(args: argparse.Namespace) -> int:
         cfg = cfg.quick()
     if args.no_compile:
         cfg.integrator.compile = False
+    overrides = {k: getattr(args, k) for k in ("runs", "trials", "seed") if getattr(args, k) is not None}
+    if overrides:
+        cfg = dataclasses.replace(cfg, **overrides)
+        try:
+            cfg.validate()
+        except ValueError as err:
+            raise ValueError(f"--{str(err).split(' ')[0]}: {err}") from None
     if not args.out.strip():
         raise ValueError("--out must name a folder, got ''")
     out = Path(args.out)
@@ -65,6 +73,8 @@ def _train(args: argparse.Namespace) -> int:
         records_path.parent.mkdir(parents=True, exist_ok=True)
     except OSError as err:
         raise ValueError(f"--out {out}: cannot create {records_path.parent} ({err.strerror})") from None
+    # the config this run trains, overrides included (written before training: an interrupted run has it too)
+    (records_path.parent / "config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2) + "\n")
     result = train(cfg, checkpoint=ckpt, resume=args.resume, progress=not args.no_progress)
     result.records.save_npz(records_path)
     s = result.records.summary()
@@ -197,6 +207,9 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--quick", action="store_true", help="a few runs x a few trials (smoke test)")
     tr.add_argument("--resume", action="store_true", help="continue from OUT/NAME/checkpoint.pt")
     tr.add_argument("--overwrite", action="store_true", help="replace a run already in OUT/NAME/")
+    tr.add_argument("--runs", type=int, default=None, help="override the config's runs")
+    tr.add_argument("--trials", type=int, default=None, help="override the config's trials")
+    tr.add_argument("--seed", type=int, default=None, help="override the config's seed")
     tr.add_argument("--no-compile", action="store_true", help="run the integrator eagerly")
     tr.add_argument("--no-progress", action="store_true", help="no progress bar")
     tr.add_argument("--json", action="store_true", help="print the summary as one JSON object")

@@ -181,3 +181,20 @@ def test_bad_records_are_one_line_errors(tmp_path, capsys):
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and str(path) in err and "not a records file" in err, (name, err)
         assert not png.exists(), name
+
+
+def test_train_overrides_are_strict_and_recorded(tmp_path, capsys):
+    import json
+
+    cfg = tmp_path / "exp.yaml"
+    cfg.write_text("name: ov\nalgorithm: sarsa\nruns: 1\ntrials: 2\nintegrator: {method: rk4, native: true}\n")
+    out = tmp_path / "runs"
+    assert main(["train", str(cfg), "--out", str(out), "--no-progress", "--runs", "2", "--trials", "3",
+                 "--seed", "7", "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    saved = json.loads((out / "ov" / "config.json").read_text())
+    assert summary["runs"] == 2 and (saved["runs"], saved["trials"], saved["seed"]) == (2, 3, 7)
+    for flag, value in (("--runs", "0"), ("--trials", "1"), ("--seed", "-3")):
+        assert main(["train", str(cfg), "--out", str(tmp_path / "o2"), flag, value]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and flag in err, err

@@ -22,6 +22,21 @@ from safe_rl.systems.base import ControlAffineSystem
 log = logging.getLogger(__name__)
 
 
+def _available_device(device: torch.device | str) -> torch.device:
+    """``device`` as a ``torch.device``, or a one-line ``ValueError`` if this machine has none of it."""
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError) as err:
+        raise ValueError(f"device {device!r} is not a torch device ({err})") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"device {device!r}: no CUDA device is available here (torch.cuda.is_available() is False)")
+    if dev.type == "cuda" and dev.index is not None and dev.index >= torch.cuda.device_count():
+        raise ValueError(f"device {device!r}: this machine has {torch.cuda.device_count()} CUDA device(s)")
+    if dev.type == "mps" and not torch.backends.mps.is_available():
+        raise ValueError(f"device {device!r}: MPS is not available here")
+    return dev
+
+
 class CLFEnv(EnvBase):
     """``batch_size=[num_envs]`` lanes of ``system`` under its base controller family.
 
@@ -58,6 +73,7 @@ class CLFEnv(EnvBase):
             raise ValueError(f"max_steps must be an integer >= 1, got {max_steps!r}")
         if not dtype.is_floating_point:
             raise ValueError(f"dtype must be a floating-point dtype, got {dtype}")
+        device = _available_device(device)
         super().__init__(device=device, batch_size=torch.Size([num_envs]))
         self.system = system
         self.dt = float(system.decision_interval)
@@ -171,5 +187,8 @@ class CLFEnv(EnvBase):
         return w.clamp(s.param_low, s.param_high)
 
     def _set_seed(self, seed: int | None) -> None:
-        """The dynamics and start state are deterministic; nothing random to seed here."""
+        """Seed torch's global generator, which random actions (``rand_action``, ``rollout``
+        without a policy) draw from; the dynamics and the start state are deterministic."""
         self._seed = seed
+        if seed is not None:
+            torch.manual_seed(seed)

@@ -18,7 +18,8 @@ class GymCLFEnv(gym.Env):
 
     Observations are the wrapped state; the action is ``w`` in the family's effective range
     (values outside it are mapped in and reported as ``info["action_corrected"]``). ``info``
-    also carries ``time``, ``lyapunov`` and ``lyapunov_violation``.
+    also carries ``time``, ``lyapunov``, ``lyapunov_violation``, ``applied_param`` and, with
+    ``action="torque", safety_filter=alpha``, the filter's ``filter_*`` entries.
 
     Example:
         >>> import gymnasium as gym
@@ -31,8 +32,11 @@ class GymCLFEnv(gym.Env):
 
     metadata = {"render_modes": []}
 
-    def __init__(self, system: str = "pendulum", **kwargs: Any) -> None:
+    def __init__(self, system: str = "pendulum", num_envs: int = 1, **kwargs: Any) -> None:
         super().__init__()
+        if num_envs != 1:
+            raise ValueError(f"a gymnasium env here is one lane, got num_envs={num_envs!r}; for a batch use "
+                             "gymnasium.make_vec or safe_rl.make_env(..., num_envs=N)")
         self._env = make_env(system, num_envs=1, **kwargs)
         s = self._env.base_env.system
         high = np.array([math.pi if p is not None else np.inf for p in s.periods], dtype=np.float64)
@@ -56,7 +60,12 @@ class GymCLFEnv(gym.Env):
             "time": float(nxt["time"]), "lyapunov": float(nxt["lyapunov"]),
             "lyapunov_violation": bool(nxt["lyapunov_violation"]),
             "action_corrected": bool(nxt["action_corrected"]),
+            "applied_param": float(nxt["applied_param"]),
         }
+        for key in nxt.keys():  # the CLF filter's log, in torque mode with a filter
+            if isinstance(key, str) and key.startswith("filter_"):
+                value = nxt[key].reshape(-1)[0]
+                info[key] = bool(value) if value.dtype == torch.bool else float(value)
         return (self._obs(nxt), float(nxt["reward"]), bool(nxt["terminated"]), bool(nxt["truncated"]), info)
 
     @staticmethod

@@ -19,7 +19,7 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
-from torchrl.data import Categorical, Composite, Unbounded
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
 from safe_rl.systems.base import ControlAffineSystem
@@ -137,9 +137,13 @@ class LyapunovConstraint(Transform):
 
     # ---- specs ------------------------------------------------------------------------------
     def transform_input_spec(self, input_spec: Composite) -> Composite:
+        # the range a policy should aim for (SAC/PPO users read their bounds here); anything outside
+        # it, NaN included, is still accepted and mapped in by the inverse
         spec = input_spec["full_action_spec", self.action_key]
-        input_spec["full_action_spec", self.action_key] = Unbounded(spec.shape, dtype=spec.dtype,
-                                                                    device=spec.device)
+        s = self.system
+        input_spec["full_action_spec", self.action_key] = Bounded(low=s.param_low, high=s.param_high,
+                                                                  shape=spec.shape, dtype=spec.dtype,
+                                                                  device=spec.device)
         return input_spec
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
