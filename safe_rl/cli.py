@@ -75,7 +75,8 @@ def _train(args: argparse.Namespace) -> int:
         raise ValueError(f"--out {out}: cannot create {records_path.parent} ({err.strerror})") from None
     # the config this run trains, overrides included (written before training: an interrupted run has it too)
     (records_path.parent / "config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2) + "\n")
-    result = train(cfg, checkpoint=ckpt, resume=args.resume, progress=not args.no_progress)
+    logger = _make_logger(args.logger, cfg.name, records_path.parent / "logs") if args.logger else None
+    result = train(cfg, checkpoint=ckpt, resume=args.resume, progress=not args.no_progress, logger=logger)
     result.records.save_npz(records_path)
     s = result.records.summary()
     summary = {"experiment": cfg.name, **s, "paper": cfg.paper_end_time, "seconds": round(result.seconds, 2),
@@ -88,6 +89,21 @@ def _train(args: argparse.Namespace) -> int:
               f"violations {s['violations']}, corrections {s['corrections']}, "
               f"{result.env_steps} steps in {result.seconds:.1f} s -> {records_path}")
     return 0
+
+
+def _make_logger(kind: str, name: str, folder):
+    """A TorchRL logger writing under ``folder`` (``csv`` needs nothing; ``tensorboard`` its package)."""
+    from torchrl.record.loggers import CSVLogger
+
+    if kind == "csv":
+        return CSVLogger(exp_name=name, log_dir=str(folder))
+    try:
+        import tensorboard  # noqa: F401
+    except ImportError:
+        raise ValueError("--logger tensorboard needs the tensorboard package (pip install tensorboard)") from None
+    from torchrl.record.loggers import TensorboardLogger
+
+    return TensorboardLogger(exp_name=name, log_dir=str(folder))
 
 
 def _reproduce(args: argparse.Namespace) -> int:
@@ -207,6 +223,8 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--quick", action="store_true", help="a few runs x a few trials (smoke test)")
     tr.add_argument("--resume", action="store_true", help="continue from OUT/NAME/checkpoint.pt")
     tr.add_argument("--overwrite", action="store_true", help="replace a run already in OUT/NAME/")
+    tr.add_argument("--logger", choices=["csv", "tensorboard"], default=None,
+                    help="write every trial's scalars with a TorchRL logger under OUT/NAME/logs")
     tr.add_argument("--runs", type=int, default=None, help="override the config's runs")
     tr.add_argument("--trials", type=int, default=None, help="override the config's trials")
     tr.add_argument("--seed", type=int, default=None, help="override the config's seed")

@@ -198,3 +198,14 @@ def test_train_overrides_are_strict_and_recorded(tmp_path, capsys):
         assert main(["train", str(cfg), "--out", str(tmp_path / "o2"), flag, value]) == 2
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and flag in err, err
+
+
+def test_train_logger_csv_writes_every_trial(tmp_path, capsys):
+    cfg = tmp_path / "exp.yaml"
+    cfg.write_text("name: lg\nalgorithm: sarsa\nruns: 2\ntrials: 3\nintegrator: {method: rk4, native: true}\n")
+    out = tmp_path / "runs"
+    assert main(["train", str(cfg), "--out", str(out), "--no-progress", "--logger", "csv"]) == 0
+    files = {f"{p.parent.name}/{p.name}": p for p in (out / "lg" / "logs").rglob("*.csv")}
+    assert {"run0/end_time.csv", "run1/violations.csv"} <= set(files)
+    rows = [line.split(",") for line in files["run0/end_time.csv"].read_text().splitlines()]
+    assert [int(r[0]) for r in rows] == [1, 2, 3] and all(float(r[1]) > 0 for r in rows)

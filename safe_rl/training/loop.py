@@ -86,7 +86,9 @@ class _Run:
     independent of the other lanes, so this changes no result (tested).
     """
 
-    def __init__(self, cfg: ExperimentConfig | Sequence[ExperimentConfig], device, fast: bool = True) -> None:
+    def __init__(self, cfg: ExperimentConfig | Sequence[ExperimentConfig], device, fast: bool = True,
+                 logger=None) -> None:
+        self.logger = logger  # a torchrl.record.loggers.Logger, or None
         self.all_blocks = [cfg] if isinstance(cfg, ExperimentConfig) else list(cfg)
         self.device = torch.device(device)
         self.fast = fast
@@ -210,11 +212,20 @@ class _Run:
             rec.violations[lanes, col] = acc["violations"][ended].long()
             rec.corrections[lanes, col] = acc["corrections"][ended].long()
             rec.truncated[lanes, col] = ~term
+            if self.logger is not None:
+                self._log_trials(lanes, col)
         for v in acc.values():
             v[done] = 0.0
         if any_ended:
             self.trial = torch.where(ended, self.trial + 1, self.trial)
             self._trials_updated()
+
+    def _log_trials(self, lanes: torch.Tensor, trials: torch.Tensor) -> None:
+        """Each finished trial's scalars, as ``run<lane>/<field>`` at step = trial index (from 1)."""
+        rec = self.records
+        for lane, trial in zip(lanes.tolist(), trials.tolist()):
+            for field in ("end_time", "ret", "mean_w", "steps", "violations", "corrections"):
+                self.logger.log_scalar(f"run{lane}/{field}", float(getattr(rec, field)[lane, trial]), step=trial + 1)
 
     def _stop_if_not_finite(self, nxt: TensorDict) -> None:
         """Raise :class:`NonFiniteStateError` naming the first lane whose state or ``L`` is not finite."""
@@ -303,7 +314,7 @@ class _Run:
 
 def train(cfg: ExperimentConfig, *, device: str | torch.device = "cpu", checkpoint: str | Path | None = None,
           resume: bool = False, progress: bool | Callable[[int, int], None] = True,
-          max_env_steps: int | None = None, fast: bool = True) -> TrainResult:
+          max_env_steps: int | None = None, fast: bool = True, logger=None) -> TrainResult:
     """Train ``cfg.runs`` independent runs of ``cfg`` for ``cfg.trials`` trials each.
 
     Args:
@@ -317,6 +328,9 @@ def train(cfg: ExperimentConfig, *, device: str | torch.device = "cpu", checkpoi
             update and the next step (see :class:`~safe_rl.training.agents.Agent`);
             ``False`` runs every action through the policy modules and lets the loss compute
             its own features. Both give bitwise the same records (tested).
+        logger: a TorchRL logger (``torchrl.record.loggers.CSVLogger``, ``TensorboardLogger``,
+            ...): every finished trial's end-time, return, mean ``w``, steps, violations and
+            corrections as ``run<i>/<field>`` scalars at step = the trial's number.
 
     Example:
         >>> from safe_rl.training import ExperimentConfig, train
@@ -327,13 +341,13 @@ def train(cfg: ExperimentConfig, *, device: str | torch.device = "cpu", checkpoi
         torch.Size([2, 2])
     """
     return train_lanes([cfg], device=device, checkpoint=checkpoint, resume=resume, progress=progress,
-                       max_env_steps=max_env_steps, fast=fast)[0]
+                       max_env_steps=max_env_steps, fast=fast, logger=logger)[0]
 
 
 def train_lanes(configs: Sequence[ExperimentConfig], *, device: str | torch.device = "cpu",
                 checkpoint: str | Path | None = None, resume: bool = False,
                 progress: bool | Callable[[int, int], None] = True, max_env_steps: int | None = None,
-                fast: bool = True) -> list[TrainResult]:
+                fast: bool = True, logger=None) -> list[TrainResult]:
     """Train several lane-compatible experiments as blocks of lanes of one env.
 
     Each experiment keeps its own seed and random stream, so its records equal those of
@@ -353,7 +367,7 @@ def train_lanes(configs: Sequence[ExperimentConfig], *, device: str | torch.devi
     for c in blocks:
         c.validate()
     start = time.perf_counter()
-    run = _Run(blocks, device, fast=fast)
+    run = _Run(blocks, device, fast=fast, logger=logger)
     cfg = run.cfg
     if resume:
         if checkpoint is None:
