@@ -3,70 +3,21 @@
 from __future__ import annotations
 
 import json
-import textwrap
+from pathlib import Path
 
 import pytest
 
 from safe_rl.cli import main
 from safe_rl.systems.registry import SYSTEMS, resolve_system
 
-PLUGIN = textwrap.dedent('''
-    import torch
-    from safe_rl import ControlAffineSystem
-
-    class Cart1D(ControlAffineSystem):
-        """x' = u, |u| <= 1, L = x^2/2, goal |x| <= 0.05; kappa(x, w) = -clip(w x, +-1)."""
-
-        state_names = ("x",)
-        periods = (None,)
-        decision_interval = 0.25
-        max_steps = 200
-        feature_box = ((-2.0, 2.0),)
-
-        def f(self, x):
-            return torch.zeros_like(x)
-
-        def g(self, x):
-            return torch.ones_like(x).unsqueeze(-1)
-
-        @property
-        def control_low(self):
-            return torch.tensor([-1.0], dtype=torch.float64)
-
-        @property
-        def control_high(self):
-            return torch.tensor([1.0], dtype=torch.float64)
-
-        def lyapunov(self, x):
-            return 0.5 * x[..., 0] ** 2
-
-        def lyapunov_grad(self, x):
-            return x.clone()
-
-        def goal_event(self, x):
-            return x[..., 0] ** 2 - 0.05 ** 2
-
-        @property
-        def param_low(self):
-            return 0.5
-
-        @property
-        def param_high(self):
-            return 4.0
-
-        def controller(self, x, w):
-            return (-w * x).clamp(-1.0, 1.0)
-
-        def start_state(self, batch, *, dtype=torch.float64, device="cpu"):
-            return torch.ones(batch, 1, dtype=dtype, device=device)
-
-    NOT_A_SYSTEM = 3
-''')
+# a module outside the package that defines a system (the one of test_custom_system.py) and a non-system
+PLUGIN = "from test_custom_system import Cart1D  # noqa: F401\n\nNOT_A_SYSTEM = 3\n"
 
 
 @pytest.fixture
 def plugin(tmp_path, monkeypatch):
     (tmp_path / "my_plugin_systems.py").write_text(PLUGIN)
+    monkeypatch.syspath_prepend(str(Path(__file__).parent))
     monkeypatch.syspath_prepend(str(tmp_path))
     yield "my_plugin_systems:Cart1D"
     for name in [n for n in SYSTEMS if n.startswith("my_plugin") or n == "cart1d_ep"]:
