@@ -1,0 +1,109 @@
+"""Adversarial safety: every system × mode × adversary, from the start and from certified states.
+
+The claim under test: in parameter mode every action keeps ``L`` from rising (beyond the audit's
+tolerance) from any state of the start's level set, and in filtered torque mode wherever the filter
+is feasible. A small budget runs in the quick suite; ``slow`` runs a larger one. Combinations
+where the claim is known not to hold are marked ``xfail(strict=True)``: if they start holding, the
+test says so. Counts of violations and of ``filter_infeasible`` steps are printed (``-s``).
+"""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+import safe_rl
+from safe_rl.integration.integrator import IntegratorConfig
+
+SYSTEMS = ["pendulum", "double_integrator", "cart_pole"]
+ADVERSARIES = ["nan", "inf", "huge", "subnormal", "alternating", "uniform"]
+#: (system, mode, start) where rises were measured: the cart-pole filter's projection onto the
+#: boundary L̇ = −α·L is a discontinuous feedback, and the integration error along it raises L by
+#: up to 1e-2 per step at 40 RK4 substeps (1e-3 at 400).
+KNOWN_UNSAFE = {("cart_pole", "torque", "start"), ("cart_pole", "torque", "level_set")}
+#: seen only with the larger budget: from states of the cart-pole's level set away from the start,
+#: its damping-gain family let L rise in 28 of 46 080 lane-steps (none from the start state)
+KNOWN_UNSAFE_LONG = {("cart_pole", "parameter", "level_set")}
+
+
+def _actions(adversary: str, lanes: int, step: int, low: float, high: float, gen: torch.Generator):
+    if adversary == "nan":
+        return torch.full((lanes, 1), math.nan, dtype=torch.float64)
+    if adversary == "inf":
+        return torch.full((lanes, 1), math.inf if step % 2 else -math.inf, dtype=torch.float64)
+    if adversary == "huge":
+        return torch.full((lanes, 1), 1e300 if step % 3 else -1e300, dtype=torch.float64)
+    if adversary == "subnormal":
+        return torch.full((lanes, 1), 5e-324 if step % 2 else -5e-324, dtype=torch.float64)
+    if adversary == "alternating":
+        return torch.full((lanes, 1), high if step % 2 else low, dtype=torch.float64)
+    return low + (high - low) * torch.rand(lanes, 1, dtype=torch.float64, generator=gen)
+
+
+def _level_set_states(env, lanes: int, gen: torch.Generator) -> torch.Tensor:
+    """States sampled in the feature box with ``L ≤ L(start)`` (rejection sampling)."""
+    system = env.base_env.system
+    inner = getattr(system, "system", system)
+    level = float(inner.lyapunov(inner.start_state(1)))
+    low = torch.tensor([lo for lo, _ in inner.feature_box], dtype=torch.float64)
+    high = torch.tensor([hi for _, hi in inner.feature_box], dtype=torch.float64)
+    found = []
+    while sum(len(f) for f in found) < lanes:
+        x = low + (high - low) * torch.rand(4096, len(low), dtype=torch.float64, generator=gen)
+        found.append(x[inner.lyapunov(x) <= level])
+    return torch.cat(found)[:lanes]
+
+
+def _run(system: str, mode: str, start: str, adversary: str, lanes: int, steps: int) -> tuple[int, int, int]:
+    """(violations, infeasible steps, lane-steps)."""
+    integrator = IntegratorConfig(method="rk4", substeps=40, chunk=40, native=system == "pendulum")
+    kwargs = {"action": "torque", "safety_filter": 0.0} if mode == "torque" else {}
+    env = safe_rl.make_env(system, num_envs=lanes, integrator=integrator, **kwargs)
+    base = env.base_env.system
+    low, high = base.param_low, base.param_high
+    gen = torch.Generator().manual_seed(hash((system, mode, start, adversary)) % 2**31)
+    td = env.reset()
+    if start == "level_set":
+        td["observation"] = _level_set_states(env, lanes, gen)
+    violations = infeasible = 0
+    for k in range(steps):
+        td["action"] = _actions(adversary, lanes, k, low, high, gen)
+        td, td_next = env.step_and_maybe_reset(td)
+        nxt = td["next"]
+        violations += int(nxt["lyapunov_violation"].sum())
+        if "filter_infeasible" in nxt.keys():
+            infeasible += int(nxt["filter_infeasible"].sum())
+        assert torch.isfinite(nxt["observation"]).all()
+        td = td_next
+    return violations, infeasible, lanes * steps
+
+
+def _cases(known: set, skip: set = frozenset()):
+    for system in SYSTEMS:
+        for mode in ("parameter", "torque"):
+            for start in ("start", "level_set"):
+                if (system, mode, start) in skip:
+                    continue
+                marks = [pytest.mark.xfail(strict=True, reason="measured rises, see KNOWN_UNSAFE")] \
+                    if (system, mode, start) in known else []
+                yield pytest.param(system, mode, start, marks=marks, id=f"{system}-{mode}-{start}")
+
+
+@pytest.mark.parametrize("system,mode,start", list(_cases(KNOWN_UNSAFE)))
+def test_no_lyapunov_rise_under_any_adversary(system, mode, start):
+    totals = [_run(system, mode, start, a, lanes=8, steps=8) for a in ADVERSARIES]
+    violations, infeasible, lane_steps = (sum(t[i] for t in totals) for i in range(3))
+    print(f"{system} {mode} {start}: {violations} violations, {infeasible} infeasible in {lane_steps} lane-steps")
+    assert infeasible == 0  # the pendulum's and double integrator's filters are feasible everywhere
+    assert violations == 0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("system,mode,start", list(_cases(KNOWN_UNSAFE_LONG, skip=KNOWN_UNSAFE)))
+def test_no_lyapunov_rise_under_any_adversary_long(system, mode, start):
+    totals = [_run(system, mode, start, a, lanes=256, steps=30) for a in ADVERSARIES]
+    violations, infeasible, lane_steps = (sum(t[i] for t in totals) for i in range(3))
+    print(f"{system} {mode} {start}: {violations} violations, {infeasible} infeasible in {lane_steps} lane-steps")
+    assert violations == 0 and infeasible == 0
