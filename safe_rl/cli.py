@@ -80,14 +80,15 @@ def _train(args: argparse.Namespace) -> int:
     result.records.save_npz(records_path)
     s = result.records.summary()
     summary = {"experiment": cfg.name, **s, "paper": cfg.paper_end_time, "seconds": round(result.seconds, 2),
-               "env_steps": result.env_steps, "records": str(records_path)}
+               "env_steps": result.env_steps, "lane_steps": result.lane_steps, "records": str(records_path)}
     if args.json:
         print(json.dumps(summary))
     else:
         paper = "" if cfg.paper_end_time is None else f" (paper {cfg.paper_end_time:.2f} s)"
         print(f"{cfg.name}: last-trial end-time {s['mean']:.2f} ± {s['std']:.2f} s over {s['runs']} runs{paper}; "
               f"violations {s['violations']}, corrections {s['corrections']}, "
-              f"{result.env_steps} steps in {result.seconds:.1f} s -> {records_path}")
+              f"{result.env_steps} batched steps ({result.lane_steps} lane-steps) in {result.seconds:.1f} s "
+              f"-> {records_path}")
     return 0
 
 

@@ -65,3 +65,12 @@ def test_gymnasium_num_envs_and_info():
 def test_devices_the_machine_cannot_serve_are_clear_errors(device, needle):
     with pytest.raises(ValueError, match=needle):
         safe_rl.make_env("pendulum", device=device)
+
+
+def test_a_float32_action_is_applied_in_the_specs_dtype():
+    env = safe_rl.make_env("pendulum", num_envs=2)
+    td = env.reset()
+    td["action"] = torch.full((2, 1), 0.2, dtype=torch.float32)
+    out = env.step(td)["next"]
+    assert out["applied_param"].dtype == env.action_spec.dtype == torch.float64
+    assert out["applied_param"][0, 0].item() == pytest.approx(0.2, rel=1e-7)

@@ -83,7 +83,11 @@ class LyapunovConstraint(Transform):
 
     # ---- inverse: agent -> env --------------------------------------------------------------
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
-        w, corrected = self.map_action(tensordict.get(self.action_key))
+        action = tensordict.get(self.action_key)
+        base = getattr(self.parent, "base_env", None)
+        if base is not None and action.dtype != base.dtype:  # e.g. a float32 policy: the spec's dtype
+            action = action.to(base.dtype)
+        w, corrected = self.map_action(action)
         tensordict.set(self.action_key, w)
         tensordict.set("action_corrected", corrected)
         return tensordict
