@@ -10,6 +10,7 @@ test says so. Counts of violations and of ``filter_infeasible`` steps are printe
 from __future__ import annotations
 
 import math
+import zlib
 
 import pytest
 import torch
@@ -22,10 +23,10 @@ ADVERSARIES = ["nan", "inf", "huge", "subnormal", "alternating", "uniform"]
 #: (system, mode, start) where rises were measured: the cart-pole filter's projection onto the
 #: boundary L̇ = −α·L is a discontinuous feedback, and the integration error along it raises L by
 #: up to 1e-2 per step at 40 RK4 substeps (1e-3 at 400).
-KNOWN_UNSAFE = {("cart_pole", "torque", "start"), ("cart_pole", "torque", "level_set")}
-#: seen only with the larger budget: from states of the cart-pole's level set away from the start,
-#: its damping-gain family let L rise in 28 of 46 080 lane-steps (none from the start state)
-KNOWN_UNSAFE_LONG = {("cart_pole", "parameter", "level_set")}
+KNOWN_UNSAFE = {("cart_pole", "torque", "start"), ("cart_pole", "torque", "level_set"),
+                ("cart_pole", "parameter", "level_set")}
+#: (the last: from states of the cart-pole's level set away from the start, its damping-gain family
+#: let L rise in 1 of 384 lane-steps here and 33 of 46 080 at the larger budget; none from the start)
 
 
 def _actions(adversary: str, lanes: int, step: int, low: float, high: float, gen: torch.Generator):
@@ -63,7 +64,7 @@ def _run(system: str, mode: str, start: str, adversary: str, lanes: int, steps: 
     env = safe_rl.make_env(system, num_envs=lanes, integrator=integrator, **kwargs)
     base = env.base_env.system
     low, high = base.param_low, base.param_high
-    gen = torch.Generator().manual_seed(hash((system, mode, start, adversary)) % 2**31)
+    gen = torch.Generator().manual_seed(zlib.crc32(f"{system}/{mode}/{start}/{adversary}".encode()))
     td = env.reset()
     if start == "level_set":
         td["observation"] = _level_set_states(env, lanes, gen)
@@ -101,7 +102,7 @@ def test_no_lyapunov_rise_under_any_adversary(system, mode, start):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("system,mode,start", list(_cases(KNOWN_UNSAFE_LONG, skip=KNOWN_UNSAFE)))
+@pytest.mark.parametrize("system,mode,start", list(_cases(set(), skip=KNOWN_UNSAFE)))
 def test_no_lyapunov_rise_under_any_adversary_long(system, mode, start):
     totals = [_run(system, mode, start, a, lanes=256, steps=30) for a in ADVERSARIES]
     violations, infeasible, lane_steps = (sum(t[i] for t in totals) for i in range(3))

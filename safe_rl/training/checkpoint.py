@@ -75,3 +75,38 @@ def load_checkpoint(path: str | Path, fingerprint: str) -> dict:
     if payload.get("fingerprint") != fingerprint:
         raise CheckpointError(f"{path}: written by a different experiment config; refusing to resume")
     return payload
+
+
+def check_run_state(data: dict, runs: int, trials: int, max_steps: int, accumulators: tuple[str, ...]) -> None:
+    """Refuse a training run's checkpoint whose entries lack the run's keys, shapes and ranges.
+
+    The digest catches damage; this catches a well-formed file that does not describe this run
+    (written by other code, or edited and re-digested).
+    """
+    from safe_rl.training.records import TrialRecords
+
+    missing = {"root", "networks", "generator", "trial", "acc", "records", "env_steps", "next_checkpoint"} - set(data)
+    if missing:
+        raise CheckpointError(f"checkpoint lacks {sorted(missing)}")
+    trial = data["trial"]
+    if not (isinstance(trial, torch.Tensor) and trial.dtype == torch.int64 and trial.shape == (runs,)):
+        raise CheckpointError(f"checkpoint's trial counters are not int64 of shape ({runs},)")
+    if bool(((trial < 0) | (trial > trials)).any()):
+        raise CheckpointError(f"checkpoint's trial counters leave [0, {trials}]")
+    acc = data["acc"]
+    if not (isinstance(acc, dict) and set(acc) == set(accumulators)
+            and all(isinstance(v, torch.Tensor) and v.shape == (runs,) for v in acc.values())):
+        raise CheckpointError(f"checkpoint's running totals are not {list(accumulators)} of shape ({runs},)")
+    records = data["records"]
+    for key, ref in TrialRecords.empty(runs, trials, max_steps, "cpu").as_dict().items():
+        got = records.get(key) if isinstance(records, dict) else None
+        if not (isinstance(got, torch.Tensor) and got.shape == ref.shape and got.dtype == ref.dtype):
+            raise CheckpointError(f"checkpoint's records.{key} is not {ref.dtype} of shape {tuple(ref.shape)}")
+    networks = data["networks"]
+    if not (isinstance(networks, dict) and all(isinstance(v, dict) for v in networks.values())):
+        raise CheckpointError("checkpoint's networks are not state dicts")
+    for name, weights in networks.items():
+        if any(isinstance(v, torch.Tensor) and not bool(torch.isfinite(v).all()) for v in weights.values()):
+            raise CheckpointError(f"checkpoint's {name} weights are not finite")
+    if not (isinstance(data["env_steps"], int) and data["env_steps"] >= 0):
+        raise CheckpointError("checkpoint's step count is not a non-negative integer")

@@ -27,7 +27,7 @@ from safe_rl.envs.lean_step import LeanStep
 from safe_rl.errors import NonFiniteStateError
 from safe_rl.modules.exploration import LaneGenerators
 from safe_rl.training.agents import Agent, build_agent
-from safe_rl.training.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from safe_rl.training.checkpoint import CheckpointError, check_run_state, load_checkpoint, save_checkpoint
 from safe_rl.training.config import ExperimentConfig
 from safe_rl.training.lane_groups import lane_slices, merged_config
 from safe_rl.training.records import TrialRecords
@@ -256,36 +256,6 @@ class _Run:
             state["finished"] = {name: r.as_dict() for name, r in self.finished.items()}
         return state
 
-    def _check_schema(self, data: dict) -> None:
-        """Refuse a checkpoint whose entries do not have this run's keys, shapes and ranges."""
-        n, trials = self.cfg.runs, self.cfg.trials
-        missing = {"root", "networks", "generator", "trial", "acc", "records", "env_steps",
-                   "next_checkpoint"} - set(data)
-        if missing:
-            raise CheckpointError(f"checkpoint lacks {sorted(missing)}")
-        trial = data["trial"]
-        if not (isinstance(trial, torch.Tensor) and trial.dtype == torch.int64 and trial.shape == (n,)):
-            raise CheckpointError(f"checkpoint's trial counters are not int64 of shape ({n},)")
-        if bool(((trial < 0) | (trial > trials)).any()):
-            raise CheckpointError(f"checkpoint's trial counters leave [0, {trials}]")
-        acc = data["acc"]
-        if not (isinstance(acc, dict) and set(acc) == set(ACCUMULATORS)
-                and all(isinstance(v, torch.Tensor) and v.shape == (n,) for v in acc.values())):
-            raise CheckpointError(f"checkpoint's running totals are not {list(ACCUMULATORS)} of shape ({n},)")
-        empty = TrialRecords.empty(n, trials, self.env.base_env.max_steps, "cpu").as_dict()
-        records = data["records"]
-        for key, ref in empty.items():
-            got = records.get(key) if isinstance(records, dict) else None
-            if not (isinstance(got, torch.Tensor) and got.shape == ref.shape and got.dtype == ref.dtype):
-                raise CheckpointError(f"checkpoint's records.{key} is not {ref.dtype} of shape {tuple(ref.shape)}")
-        if not (isinstance(data["networks"], dict) and all(isinstance(v, dict) for v in data["networks"].values())):
-            raise CheckpointError("checkpoint's networks are not state dicts")
-        for name, weights in data["networks"].items():
-            if any(isinstance(v, torch.Tensor) and not bool(torch.isfinite(v).all()) for v in weights.values()):
-                raise CheckpointError(f"checkpoint's {name} weights are not finite")
-        if not (isinstance(data["env_steps"], int) and data["env_steps"] >= 0):
-            raise CheckpointError("checkpoint's step count is not a non-negative integer")
-
     def load(self, data: dict) -> None:
         finished = data.get("finished", {})
         if finished:  # the checkpoint was taken after some blocks were dropped: drop them too
@@ -295,7 +265,7 @@ class _Run:
             self.finished = {k: TrialRecords.from_dict({f: v.to(self.device) for f, v in r.items()})
                              for k, r in finished.items()}
             self._build([b for b in self.all_blocks if b.name not in finished])
-        self._check_schema(data)
+        check_run_state(data, self.cfg.runs, self.cfg.trials, self.env.base_env.max_steps, ACCUMULATORS)
         try:
             self.root = TensorDict(data["root"], batch_size=self.env.batch_size, device=self.device)
             for k, net in self.agent.networks.items():

@@ -84,9 +84,9 @@ class LyapunovConstraint(Transform):
     # ---- inverse: agent -> env --------------------------------------------------------------
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = tensordict.get(self.action_key)
-        base = getattr(self.parent, "base_env", None)
-        if base is not None and action.dtype != base.dtype:  # e.g. a float32 policy: the spec's dtype
-            action = action.to(base.dtype)
+        dtype = getattr(getattr(self.parent, "base_env", None), "dtype", None)
+        if isinstance(dtype, torch.dtype) and action.dtype != dtype:  # e.g. a float32 policy: the env's dtype
+            action = action.to(dtype)
         w, corrected = self.map_action(action)
         tensordict.set(self.action_key, w)
         tensordict.set("action_corrected", corrected)
