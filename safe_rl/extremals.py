@@ -35,7 +35,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import torch
-from scipy.integrate import solve_ivp
 
 from safe_rl.systems.base import ControlAffineSystem
 
@@ -151,30 +150,11 @@ def scan_extremals(system: ControlAffineSystem, directions: torch.Tensor, horizo
 
 def bang_bang_replay(system: ControlAffineSystem, switch_times: list[float], torques: list[float], horizon: float,
                      *, rtol: float = 1e-11, atol: float = 1e-13, max_step: float = 0.02) -> float:
-    """First goal entry under the given bang-bang arcs, the state alone integrated by ``solve_ivp``.
+    """First goal entry under the given bang-bang arcs, the state alone integrated by ``solve_ivp``
+    (:func:`safe_rl.time_optimal.replay_arcs`); ``inf`` if it never enters."""
+    from safe_rl.time_optimal import replay_arcs
 
-    ``max_step`` keeps a small goal from being stepped over (the event is found by a sign change
-    of the goal function between steps).
-    """
-    x = system.start_state(1, dtype=torch.float64)[0].numpy()
-
-    def goal(_t, y):
-        return float(system.goal_event(torch.from_numpy(y).unsqueeze(0))[0])
-
-    goal.terminal, goal.direction = True, -1
-    edges = [0.0, *switch_times, horizon]
-    for (t0, t1), u in zip(zip(edges[:-1], edges[1:]), torques):
-        u_t = torch.tensor([[u]], dtype=torch.float64)
-
-        def field_(_t, y, u_t=u_t):
-            return system.dynamics(torch.from_numpy(y).unsqueeze(0), u_t)[0].numpy()
-
-        sol = solve_ivp(field_, (t0, t1), x, method="DOP853", rtol=rtol, atol=atol, events=goal,
-                        max_step=max_step)
-        if sol.t_events[0].size:
-            return float(sol.t_events[0][0])
-        x = sol.y[:, -1]
-    return math.inf
+    return replay_arcs(system, [0.0, *switch_times, horizon], torques, rtol=rtol, atol=atol, max_step=max_step)
 
 
 def _basins(entry: np.ndarray, keep: int) -> list[int]:
@@ -226,8 +206,8 @@ def time_optimal_by_extremals(system: ControlAffineSystem, *, directions: int = 
     finite = np.isfinite(entry)
     if not finite.any():
         return ExtremalResult(math.inf, [], [], [], math.inf, len(dirs), exhaustive, 0)
-    centres = [dirs[i] for i in _basins(entry, basins)]
-    candidates = [float(entry[i]) for i in _basins(entry, basins)]
+    picked = _basins(entry, basins)
+    centres, candidates = [dirs[i] for i in picked], [float(entry[i]) for i in picked]
     # spacing of the fan: the grid step in 2-D, the typical distance between samples otherwise
     # (a 1-D costate has only the two directions ±1: nothing to sharpen)
     n = system.state_dim

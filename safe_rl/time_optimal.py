@@ -129,27 +129,38 @@ class _Transcription:
         return -float(self.system.goal_event(self.system.wrap(x_end))[0])  # ≥ 0 inside the goal
 
 
-def replay_entry_time(system: ControlAffineSystem, torques: np.ndarray, duration: float, *,
-                      rtol: float = 1e-10, atol: float = 1e-12) -> float:
-    """First entry into the goal under the piecewise-constant ``torques`` (NaN if none), by ``solve_ivp``."""
+def replay_arcs(system: ControlAffineSystem, edges, torques, *, rtol: float = 1e-10, atol: float = 1e-12,
+                max_step: float = math.inf) -> float:
+    """First goal entry (inf if none) under ``torques[k]`` held on ``[edges[k], edges[k+1]]``, by ``solve_ivp``.
+
+    ``max_step`` keeps a small goal from being stepped over (the event is found by a sign change
+    of the goal function between solver steps).
+    """
 
     def goal(_t, x):
         return float(system.goal_event(system.wrap(torch.from_numpy(x).unsqueeze(0)))[0])
 
-    goal.terminal = True
+    goal.terminal, goal.direction = True, -1
     x = system.start_state(1, dtype=torch.float64)[0].numpy()
-    h = duration / len(torques)
-    for k, u in enumerate(torques):
+    for t0, t1, u in zip(edges[:-1], edges[1:], torques):
         u_t = torch.tensor([[float(u)]], dtype=torch.float64)
 
         def field(_t, y, u_t=u_t):
             return system.dynamics(torch.from_numpy(y).unsqueeze(0), u_t)[0].numpy()
 
-        sol = solve_ivp(field, (k * h, (k + 1) * h), x, method="DOP853", rtol=rtol, atol=atol, events=goal)
-        if sol.status == 1:
+        sol = solve_ivp(field, (float(t0), float(t1)), x, method="DOP853", rtol=rtol, atol=atol, events=goal,
+                        max_step=max_step)
+        if sol.t_events[0].size:
             return float(sol.t_events[0][0])
         x = sol.y[:, -1]
-    return math.nan
+    return math.inf
+
+
+def replay_entry_time(system: ControlAffineSystem, torques: np.ndarray, duration: float, *,
+                      rtol: float = 1e-10, atol: float = 1e-12) -> float:
+    """First entry into the goal under ``torques`` on equal intervals of ``duration`` (NaN if none)."""
+    entry = replay_arcs(system, np.linspace(0.0, duration, len(torques) + 1), torques, rtol=rtol, atol=atol)
+    return entry if math.isfinite(entry) else math.nan
 
 
 def _resample(nodes: np.ndarray, torques: np.ndarray, intervals: int) -> tuple[np.ndarray, np.ndarray]:
