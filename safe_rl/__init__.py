@@ -4,7 +4,7 @@ The names below load on first use, so that ``import safe_rl`` (and ``safe-rl --h
 pay for torch until something needs it; ``gymnasium.make("safe_rl/Pendulum-v0")`` works after
 ``import safe_rl``.
 
-Example:
+Examples:
     >>> import safe_rl
     >>> env = safe_rl.make_env("pendulum", num_envs=4)
     >>> td = env.rollout(3)

@@ -20,7 +20,7 @@ The expensive rows are cached as JSON under ``~/.cache/safe_rl/bounds``
 (:mod:`safe_rl.result_cache`; ``$SAFE_RL_CACHE`` moves it), keyed by the system, its
 parameters, the settings and the source of the code that computes them.
 
-Example:
+Examples:
     >>> from safe_rl.bounds import double_integrator_time_optimal
     >>> from safe_rl.systems import DoubleIntegrator
     >>> b = double_integrator_time_optimal(DoubleIntegrator(goal_radius=1e-9))

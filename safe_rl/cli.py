@@ -113,12 +113,30 @@ def _reproduce(args: argparse.Namespace) -> int:
     from safe_rl.reproduction import reproduce
 
     summary = reproduce(args.config, args.out, quick=args.quick, resume=args.resume, workers=args.workers,
-                        progress=not args.no_progress)
+                        progress=not args.no_progress, address=args.address)
     out = Path(args.out)
     print((out / "table1.md").read_text(), end="")
     print(f"training {summary['train_seconds']:.1f} s (this call {summary['train_seconds_this_call']:.1f} s), "
           f"total of this call {summary['total_seconds']:.1f} s; "
           f"wrote {out}/table1.csv, table1.md, fig2.png, fig3.png, fig4.png")
+    return 0
+
+
+def _sweep(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from safe_rl.sweeps import run_sweep
+
+    if args.workers is not None and args.workers < 1:
+        raise ValueError(f"--workers must be >= 1, got {args.workers}")
+    rows = run_sweep(args.sweep, args.out, resume=args.resume, address=args.address, workers=args.workers,
+                     progress=not args.no_progress)
+    out = Path(args.out)
+    if args.json:
+        print(json.dumps([{k: v for k, v in r.items() if k != "curve"} for r in rows], allow_nan=False))
+    else:
+        print((out / "summary.md").read_text(), end="")
+        print(f"{len(rows)} points; wrote {out}/summary.csv, summary.md, effects.png and each point's records")
     return 0
 
 
@@ -239,9 +257,24 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--out", default="out/reproduction", help="output folder")
     rp.add_argument("--quick", action="store_true", help="a few runs x a few trials of each (smoke test)")
     rp.add_argument("--resume", action="store_true", help="continue each experiment from its checkpoint")
-    rp.add_argument("--workers", type=int, default=None, help="parallel experiment processes (default: cores)")
+    rp.add_argument("--workers", type=int, default=None, help="cores of the local Ray (default: all)")
+    rp.add_argument("--address", default=None, metavar="ADDR",
+                    help="join a running Ray cluster (e.g. auto or ray://host:10001) instead of a local one")
     rp.add_argument("--no-progress", action="store_true", help="no progress bars")
     rp.set_defaults(func=_reproduce)
+
+    sw = sub.add_parser("sweep", help="train every point of a sweep file on Ray, then tabulate",
+                        description="Train every point of a sweep (a base config plus vary/grid/random over dotted "
+                                    "keys) as Ray tasks; a killed sweep continues with --resume.")
+    sw.add_argument("sweep", help="sweep file, e.g. configs/sweeps/smoke.yaml")
+    sw.add_argument("--out", required=True, help="output folder (one folder per point, summary.csv/.md, effects.png)")
+    sw.add_argument("--resume", action="store_true", help="continue the sweep in --out; finished points stay as they are")
+    sw.add_argument("--address", default=None, metavar="ADDR",
+                    help="join a running Ray cluster (e.g. auto or ray://host:10001) instead of a local one")
+    sw.add_argument("--workers", type=int, default=None, help="cores of the local Ray (default: all)")
+    sw.add_argument("--no-progress", action="store_true", help="no progress bars")
+    sw.add_argument("--json", action="store_true", help="print the rows as one JSON list")
+    sw.set_defaults(func=_sweep)
 
     bd = sub.add_parser("bound", help="the price of safety: time-optimal bound against the safe controllers")
     bd.add_argument("--system", default="pendulum", metavar="NAME", help=systems)

@@ -42,7 +42,7 @@ def rollout_constant(system: str, w: float, *, integrator: IntegratorConfig | No
 
     ``system_kwargs`` reach the system's constructor (e.g. ``damping=0.05`` for the pendulum).
 
-    Example:
+    Examples:
         >>> from safe_rl.evaluation import rollout_constant
         >>> s = rollout_constant("pendulum", 0.225)
         >>> 18.5 < s.end_time < 19.5, s.violations

@@ -20,7 +20,7 @@ fastest basins with finer fans and smaller steps, and :func:`bang_bang_replay` c
 figure independently: ``scipy.integrate.solve_ivp`` integrates the state alone under the switch
 times found, with the goal entry located as an event.
 
-Example:
+Examples:
     >>> from safe_rl.systems import DoubleIntegrator
     >>> from safe_rl.extremals import time_optimal_by_extremals
     >>> r = time_optimal_by_extremals(DoubleIntegrator(), directions=720, horizon=3.0, step=0.01)

@@ -6,7 +6,7 @@ time-optimal swing-up by the extremal scan; its multiple-shooting cross-check (b
 starts); the zero-order-hold optimum at the system's decision rate; and the best state-dependent
 policy of the safe family by rollout. Each expensive row is cached (see :mod:`safe_rl.bounds`).
 
-Example:
+Examples:
     >>> import os, tempfile
     >>> os.environ["SAFE_RL_CACHE"] = tempfile.mkdtemp()
     >>> from safe_rl.price_of_safety import price_of_safety

@@ -4,7 +4,7 @@ It is written independently of the batched torch code and serves two purposes: t
 validate the batched integrator against it (``scipy.integrate.solve_ivp``), and the benchmark
 uses it as the plain reference the fast training loop is compared with.
 
-Example:
+Examples:
     >>> from safe_rl.reference import constant_w_end_time
     >>> round(constant_w_end_time(0.225), 1) > 0
     True

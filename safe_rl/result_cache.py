@@ -6,7 +6,7 @@ SHA-256 of its key (every input the result depends on, the package source that c
 included), written atomically, and read back only if it parses as JSON and carries that same
 key; anything else is ignored with a warning and recomputed.
 
-Example:
+Examples:
     >>> import tempfile, os
     >>> from safe_rl.result_cache import ResultCache
     >>> cache = ResultCache("doc", root=tempfile.mkdtemp())

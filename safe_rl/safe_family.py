@@ -13,7 +13,7 @@ never slower than the best base policy from the start (rollout's cost improvemen
 of its steps is a real step of the env (the same integrator, safety transform's range), so the
 time it reports is achieved, an upper bound on the family's optimum.
 
-Example:
+Examples:
     >>> from safe_rl.safe_family import best_family_policy
     >>> r = best_family_policy("double_integrator", values=5, bases=[0.31])
     >>> r.end_time <= r.base_time

@@ -15,7 +15,7 @@ reported. So ``end_time`` is achieved by a real torque-bounded controller (an up
 the true minimum), and being a local solve it need not be the global optimum; with a lower
 bound (the pendulum's energy argument in :mod:`safe_rl.bounds`) it brackets the optimum.
 
-Example:
+Examples:
     >>> from safe_rl.systems import DoubleIntegrator
     >>> from safe_rl.time_optimal import minimum_time_solve
     >>> r = minimum_time_solve(DoubleIntegrator(), w=0.311)

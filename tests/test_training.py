@@ -172,51 +172,6 @@ def test_kill_9_then_resume_gives_the_uninterrupted_result(tmp_path):
         assert torch.equal(value.nan_to_num(-1), getattr(b, name).nan_to_num(-1)), name
 
 
-_ORPHAN_SCRIPT = """
-import multiprocessing as mp, sys, time
-
-def child(parent):
-    from safe_rl.reproduction.runner import _exit_with_parent
-    _exit_with_parent(parent, poll_seconds=0.1)
-    time.sleep(120)
-
-if __name__ == "__main__":
-    import os
-    p = mp.get_context("spawn").Process(target=child, args=(os.getpid(),))
-    p.start()
-    print(p.pid, flush=True)
-    time.sleep(120)
-"""
-
-
-def test_suite_workers_exit_when_the_suite_is_killed(tmp_path):
-    """kill -9 of `safe-rl reproduce` must not leave workers training on into a --resume."""
-    script = tmp_path / "parent.py"
-    script.write_text(_ORPHAN_SCRIPT)
-    parent = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True, cwd=tmp_path)
-    child_pid = int(parent.stdout.readline())
-    time.sleep(2.0)
-    assert _running(child_pid)  # alive while its parent lives
-    parent.send_signal(signal.SIGKILL)  # perhaps before the child got to start its watch: still caught
-    parent.wait()
-    deadline = time.time() + 90  # (the child may still be importing torch on a busy machine)
-    while time.time() < deadline:
-        if not _running(child_pid):
-            return
-        time.sleep(0.1)
-    os.kill(child_pid, signal.SIGKILL)
-    raise AssertionError("the worker outlived its killed parent")
-
-
-def _running(pid: int) -> bool:
-    """Alive and not a zombie (an orphan's exit may never be reaped in a container)."""
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
-    except FileNotFoundError:
-        return False
-
-
 def _checkpointed(tmp_path):
     cfg = small("sarsa")
     ckpt = tmp_path / "c.pt"

@@ -50,7 +50,7 @@ class CLFEnv(EnvBase):
     line of defence; wrap it in :class:`~safe_rl.transforms.LyapunovConstraint` (as
     :func:`safe_rl.make_env` does) to accept any action and count the corrections.
 
-    Example:
+    Examples:
         >>> import torch
         >>> from safe_rl.envs import CLFEnv
         >>> from safe_rl.systems import Pendulum

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Literal
+from typing import Any, Literal
 
 import torch
 from torchrl.envs import Compose, TransformedEnv
@@ -20,7 +20,7 @@ def make_env(system: str | ControlAffineSystem = "pendulum", num_envs: int = 1, 
              integrator: IntegratorConfig | dict | None = None, device: torch.device | str = "cpu",
              discrete_values: Sequence[float] | torch.Tensor | None = None, tolerance: float = 5e-5,
              max_steps: int | None = None, action: Literal["parameter", "torque"] = "parameter",
-             safety_filter: float | None = None, **system_kwargs) -> TransformedEnv:
+             safety_filter: float | None = None, **system_kwargs: Any) -> TransformedEnv:
     """Build the CLF-constrained env: ``CLFEnv`` + ``LyapunovConstraint`` (+ ``DiscreteParameter``).
 
     With ``action="torque"`` the agent sends the torque itself instead of the base controller's
@@ -41,7 +41,7 @@ def make_env(system: str | ControlAffineSystem = "pendulum", num_envs: int = 1, 
         safety_filter: the CLF filter's ``α`` (torque actions only); ``None`` for no filter.
         **system_kwargs: forwarded to the system's constructor when ``system`` is a name.
 
-    Example:
+    Examples:
         >>> import safe_rl
         >>> env = safe_rl.make_env("pendulum", num_envs=8)
         >>> env.batch_size

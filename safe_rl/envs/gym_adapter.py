@@ -21,7 +21,7 @@ class GymCLFEnv(gym.Env):
     also carries ``time``, ``lyapunov``, ``lyapunov_violation``, ``applied_param`` and, with
     ``action="torque", safety_filter=alpha``, the filter's ``filter_*`` entries.
 
-    Example:
+    Examples:
         >>> import gymnasium as gym
         >>> import safe_rl  # registers the ids
         >>> env = gym.make("safe_rl/Pendulum-v0")

@@ -26,7 +26,7 @@ from safe_rl.transforms.lyapunov_constraint import LyapunovConstraint
 class LeanStep:
     """``step(td)`` with the effect of ``env.step(td)`` (``td["next"]`` set, ``td`` returned).
 
-    Example:
+    Examples:
         >>> import torch
         >>> import safe_rl
         >>> from safe_rl.envs.lean_step import LeanStep

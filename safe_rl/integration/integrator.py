@@ -69,7 +69,7 @@ class IntegratorConfig:
 class Integrator:
     """Integrates ``ẋ = rhs(x, w)`` over ``duration`` for every lane, locating goal entries.
 
-    Example:
+    Examples:
         >>> import torch
         >>> from safe_rl.systems import Pendulum
         >>> from safe_rl.integration import Integrator

@@ -171,7 +171,7 @@ class NativeRK4:
     Raises:
         NativeUnavailable: if the kernel cannot be built here.
 
-    Example:
+    Examples:
         >>> import torch
         >>> from safe_rl.systems import Pendulum
         >>> from safe_rl.integration.native import NativeRK4

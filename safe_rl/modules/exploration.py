@@ -24,7 +24,7 @@ class LaneGenerators:
     with its own lane count, so every block receives exactly the numbers it would receive if
     it ran alone with that generator.
 
-    Example:
+    Examples:
         >>> import torch
         >>> gens = LaneGenerators([torch.Generator().manual_seed(1), torch.Generator().manual_seed(2)], [2, 3])
         >>> both = gens.rand((5, 4), dtype=torch.float64, device="cpu")
@@ -94,7 +94,7 @@ def _draw(fn, generator: Generator | None, shape, like: torch.Tensor) -> torch.T
 class GaussianNoise(TensorDictModuleBase):
     """``action = loc + σ·ξ``, ``ξ ~ N(0, 1)``, with ``σ`` per lane from ``sigma_key``.
 
-    Example:
+    Examples:
         >>> import torch
         >>> from tensordict import TensorDict
         >>> noise = GaussianNoise(generator=torch.Generator().manual_seed(0))
@@ -127,7 +127,7 @@ class EpsilonGreedy(TensorDictModuleBase):
     Ties between maximal values are broken at random (``tie_break="random"``, default) or
     toward the lowest index (``"first"``, numpy's ``argmax``).
 
-    Example:
+    Examples:
         >>> import torch
         >>> from tensordict import TensorDict
         >>> pick = EpsilonGreedy(generator=torch.Generator().manual_seed(0))

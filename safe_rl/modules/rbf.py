@@ -28,7 +28,8 @@ class RBFNetwork(nn.Module):
     """A grid of Gaussian units with a linear read-out.
 
     Args:
-        low, high: per-dimension range of the centres. For a periodic dimension pass the
+        low: per-dimension lower end of the centres' range.
+        high: per-dimension upper end. For a periodic dimension, ``low`` and ``high`` are the
             period's ends (e.g. ``-π, π``): its ``n`` centres are spaced ``(high − low)/n`` apart
             around the circle; otherwise ``n`` centres span ``[low, high]`` inclusively.
         num_centers: centres per dimension.
@@ -38,8 +39,10 @@ class RBFNetwork(nn.Module):
         num_lanes: if given, hold that many independent weight sets (leading lane dimension).
         normalize: divide the activations by their sum (a normalized RBF network).
         init: initial value of every weight.
+        periodic_offset: for periodic dimensions, where the first centre sits, as a fraction of
+            the spacing past ``low`` (0: on ``low``; 0.5: halfway between two grid points).
 
-    Example:
+    Examples:
         >>> import math, torch
         >>> from safe_rl.modules import RBFNetwork
         >>> net = RBFNetwork(low=[-math.pi, -3], high=[math.pi, 3], num_centers=[34, 31],
@@ -53,7 +56,7 @@ class RBFNetwork(nn.Module):
     def __init__(self, low: Sequence[float], high: Sequence[float], num_centers: Sequence[int],
                  periods: Sequence[float | None] | None = None, *, width_scale: float = 1.0,
                  num_outputs: int = 1, num_lanes: int | None = None, normalize: bool = False,
-                 init: float = 0.0, dtype: torch.dtype = torch.float64,
+                 init: float = 0.0, periodic_offset: float = 0.0, dtype: torch.dtype = torch.float64,
                  device: torch.device | str | None = None) -> None:
         super().__init__()
         dims = len(num_centers)
@@ -68,6 +71,8 @@ class RBFNetwork(nn.Module):
             raise ValueError(f"width_scale must be > 0, got {width_scale!r}")
         if num_outputs < 1:
             raise ValueError(f"num_outputs must be >= 1, got {num_outputs!r}")
+        if not 0.0 <= periodic_offset < 1.0:
+            raise ValueError(f"periodic_offset must lie in [0, 1), got {periodic_offset!r}")
         if num_lanes is not None and num_lanes < 1:
             raise ValueError(f"num_lanes must be >= 1, got {num_lanes!r}")
         self.num_centers = [int(n) for n in num_centers]
@@ -78,7 +83,7 @@ class RBFNetwork(nn.Module):
         for j, (lo, hi, n, period) in enumerate(zip(low, high, self.num_centers, periods)):
             if period is not None:
                 spacing = (hi - lo) / n
-                c = lo + spacing * torch.arange(n, dtype=dtype)
+                c = lo + spacing * (torch.arange(n, dtype=dtype) + periodic_offset)
             else:
                 spacing = (hi - lo) / max(n - 1, 1)
                 c = torch.linspace(lo, hi, n, dtype=dtype)

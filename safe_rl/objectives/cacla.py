@@ -30,7 +30,7 @@ class CACLALoss(TD0Loss):
         gamma: discount factor ``γ``.
         reduction: ``"sum"``, ``"mean"`` or ``"none"``.
 
-    Example:
+    Examples:
         >>> import math, torch
         >>> from tensordict import TensorDict
         >>> from tensordict.nn import TensorDictModule

@@ -19,7 +19,7 @@ class SARSALoss(TD0Loss):
     loss is eq. 3 for a linear ``Q``: ``w_a ← w_a + α·δ·φ(s)``; :meth:`sgd_step` does it in
     closed form for an :class:`~safe_rl.modules.RBFNetwork` with one output per action.
 
-    Example:
+    Examples:
         >>> import math, torch
         >>> from tensordict import TensorDict
         >>> from tensordict.nn import TensorDictModule

@@ -16,10 +16,15 @@ log = logging.getLogger(__name__)
 
 
 def reproduce(suite_path: str | Path, out_dir: str | Path, *, quick: bool = False, resume: bool = False,
-              workers: int | None = None, progress: bool = True, device: str = "cpu") -> dict:
-    """Run the suite and write ``table1.csv``, ``table1.md``, ``fig2-4.png`` and ``timings.json``.
+              workers: int | None = None, progress: bool = True, device: str = "cpu",
+              address: str | None = None) -> dict:
+    """Run the suite on Ray and write ``table1.csv``, ``table1.md``, ``fig2-4.png`` and ``timings.json``.
 
-    Example (a few seconds with ``quick``):
+    Local Ray with ``workers`` cores (default: all) unless ``address`` names a running cluster.
+
+    A few seconds with ``quick``:
+
+    Examples:
         >>> from safe_rl.reproduction import reproduce
         >>> summary = reproduce("configs/table1.yaml", "/tmp/quick", quick=True, progress=False)  # doctest: +SKIP
     """
@@ -38,7 +43,7 @@ def reproduce(suite_path: str | Path, out_dir: str | Path, *, quick: bool = Fals
 
     # computed while the last worker finishes (a core is free then), or after the suite
     timings = run_suite(configs, out_dir, resume=resume, workers=workers, progress=progress, device=device,
-                        while_waiting=reference_rows)
+                        address=address, while_waiting=reference_rows)
     train_seconds = time.perf_counter() - start
     if not reference:
         reference_rows()

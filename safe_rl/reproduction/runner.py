@@ -1,18 +1,17 @@
-"""Run the experiments of a suite (two worker processes by default) and keep their records."""
+"""Run the experiments of a suite on Ray (:mod:`safe_rl.reproduction.engine`) and keep their records."""
 
 from __future__ import annotations
 
 import logging
-import multiprocessing as mp
 import os
-import threading
 import time
 from pathlib import Path
 from typing import Callable
 
-from safe_rl.reproduction.schedule import plan
+from safe_rl.reproduction.engine import MemberResult, run_groups
+from safe_rl.reproduction.schedule import group_cost, plan
 from safe_rl.training.config import ExperimentConfig
-from safe_rl.training.lane_groups import group_name, merged_config
+from safe_rl.training.lane_groups import group_name
 from safe_rl.training.records import TrialRecords
 
 log = logging.getLogger(__name__)
@@ -34,122 +33,49 @@ def experiment_paths(out_dir: Path, name: str) -> tuple[Path, Path]:
     return folder / "records.npz", folder / "checkpoint.pt"
 
 
-def run_experiment(cfg: ExperimentConfig | list[ExperimentConfig], out_dir: Path, *, resume: bool = False,
-                   device: str = "cpu", progress: bool = True, position: int = 0,
-                   threads: int | None = None) -> list[dict]:
-    """Train one experiment (or a lane-compatible group as one env), write each one's records.
-
-    Returns one timing summary per experiment; a group's members share its seconds.
-    """
-    import torch
-
-    from safe_rl.training.loop import train_lanes
-
-    if threads is not None:
-        torch.set_num_threads(threads)
-    group = [cfg] if isinstance(cfg, ExperimentConfig) else list(cfg)
-    _, ckpt = experiment_paths(out_dir, group_name(group))
-    ckpt.parent.mkdir(parents=True, exist_ok=True)
-    resume_now = resume and ckpt.is_file()
-    merged = merged_config(group)
-    bar = _bar(merged, position) if progress else False
-    results = train_lanes(group, device=device, checkpoint=ckpt, resume=resume_now, progress=bar or False)
-    if bar:
-        bar.close()
-    timings = []
-    for result in results:
-        records_path, _ = experiment_paths(out_dir, result.config.name)
-        records_path.parent.mkdir(parents=True, exist_ok=True)
-        result.records.save_npz(records_path)
-        timings.append({"name": result.config.name, "seconds": result.seconds, "env_steps": result.env_steps,
-                        "lane_steps": result.lane_steps, "trained_with": group_name(group)})
-    return timings
+def write_records(out_dir: Path, results: list[MemberResult]) -> None:
+    """Each experiment's ``records.npz`` (written whole, then renamed into place)."""
+    for r in results:
+        path, _ = experiment_paths(out_dir, r.config.name)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.stem + ".tmp.npz")
+        r.records.save_npz(tmp)
+        os.replace(tmp, path)
 
 
-def _bar(cfg: ExperimentConfig, position: int):
-    from tqdm import tqdm
-
-    bar = tqdm(total=cfg.runs * cfg.trials, desc=f"{cfg.name:>7}", unit="trial", position=position,
-               dynamic_ncols=True, smoothing=0.05, leave=True)
-    return _BarCallback(bar)
-
-
-class _BarCallback:
-    """Adapts a tqdm bar to ``train``'s ``progress(done, total)`` callback."""
-
-    def __init__(self, bar) -> None:
-        self.bar = bar
-
-    def __call__(self, done: int, total: int) -> None:
-        self.bar.update(done - self.bar.n)
-
-    def close(self) -> None:
-        self.bar.close()
-
-
-def _exit_with_parent(parent: int | None = None, poll_seconds: float = 1.0) -> None:
-    """End this worker when the process that started it (pid ``parent``) dies, e.g. on
-    ``kill -9`` of the suite; given the pid, a parent that died before this call counts too.
-
-    Otherwise an orphaned worker would go on training and writing checkpoints while a
-    ``--resume`` of the suite starts new workers on the same files.
-    """
-    parent = os.getppid() if parent is None else parent
-
-    def watch() -> None:
-        while True:
-            if os.getppid() != parent:
-                os._exit(1)
-            time.sleep(poll_seconds)
-
-    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
-
-
-def _worker(args) -> list[dict]:
-    groups, out_dir, resume, device, progress, position, parent = args
-    if parent != os.getpid():  # a pool process (a single job runs in the suite's own process)
-        _exit_with_parent(parent)
-    cores = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
-    if len(cores) > 1:  # one core per worker: no migrations, each keeps its caches warm
-        os.sched_setaffinity(0, {cores[position % len(cores)]})
-    timings = []
-    for group in groups:  # one after the other, each group one env
-        timings += run_experiment(group, out_dir, resume=resume, device=device, progress=progress,
-                                  position=position, threads=1)
-    return timings
+def timing(r: MemberResult) -> dict:
+    """The per-experiment line of ``timings.json``."""
+    return {"name": r.config.name, "seconds": r.seconds, "env_steps": r.env_steps, "lane_steps": r.lane_steps,
+            "trained_with": r.trained_with}
 
 
 def run_suite(configs: list[ExperimentConfig], out_dir: str | Path, *, resume: bool = False,
               workers: int | None = None, device: str = "cpu", progress: bool = True,
-              share_lanes: bool = True, while_waiting: Callable[[], object] | None = None) -> list[dict]:
-    """Run every experiment over ``workers`` processes (one thread each); returns timings.
+              share_lanes: bool = True, address: str | None = None,
+              while_waiting: Callable[[], object] | None = None) -> list[dict]:
+    """Run every experiment as Ray tasks (one core each); write records; return timings.
 
     The schedule (:func:`safe_rl.reproduction.schedule.plan`) chooses which experiments train
     as blocks of lanes of one env (:func:`~safe_rl.training.train_lanes`: the same records as
-    alone) and which worker runs which group, for the smallest predicted wall time;
+    alone), for the smallest predicted wall time on ``workers`` cores (default: this machine's,
+    or the cluster's at ``address``); the groups go to Ray longest first.
     ``share_lanes=False`` runs every experiment in its own env. ``while_waiting`` is called
-    once in this process as soon as the first worker is done and others still run (a core is
-    free then); with one worker it is not called.
+    once in this process as soon as a core is idle (see :func:`~safe_rl.reproduction.engine.run_groups`).
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    schedule = plan(configs, workers or max(1, os.cpu_count() or 1), share_lanes=share_lanes)
-    for i, groups in enumerate(schedule):
-        log.info("worker %d: %s", i, " then ".join(group_name(g) for g in groups))
-    jobs = [(groups, out_dir, resume, device, progress, i, os.getpid()) for i, groups in enumerate(schedule)]
+    if address is None:
+        workers = workers or max(1, os.cpu_count() or 1)
+    schedule = plan(configs, workers or len(configs), share_lanes=share_lanes)
+    groups = sorted((g for w in schedule for g in w), key=group_cost, reverse=True)
+    log.info("groups: %s", ", ".join(group_name(g) for g in groups))
+    checkpoints = [experiment_paths(out_dir, group_name(g))[1] for g in groups]
     start = time.perf_counter()
-    if len(jobs) == 1:
-        per_job = [_worker(j) for j in jobs]
-    else:
-        ctx = mp.get_context("spawn")
-        with ctx.Pool(len(jobs)) as pool:
-            per_job = []
-            for result in pool.imap_unordered(_worker, jobs, chunksize=1):
-                per_job.append(result)
-                if while_waiting is not None and len(per_job) == 1 < len(jobs):
-                    while_waiting()
-    timings = [t for job in per_job for t in job]
-    timings.sort(key=lambda t: [c.name for c in configs].index(t["name"]))
+    results = run_groups(groups, checkpoints, resume=resume, device=device, progress=progress, address=address,
+                         cpus=None if address else workers, on_result=lambda rs: write_records(out_dir, rs),
+                         while_waiting=while_waiting)
+    names = [c.name for c in configs]
+    timings = sorted((timing(r) for r in results), key=lambda t: names.index(t["name"]))
     log.info("suite finished in %.1f s", time.perf_counter() - start)
     return timings
 

@@ -16,7 +16,7 @@ import itertools
 from typing import Iterator
 
 from safe_rl.training.config import ExperimentConfig
-from safe_rl.training.lane_groups import lane_key
+from safe_rl.training.lane_groups import group_configs, lane_key
 
 #: the cost of one more lane in a step, relative to the step's fixed cost. Alone, one process
 #: measured 1.05 / 1.60 / 2.36 ms per step at 1 / 20 / 60 lanes (0.016); with both workers
@@ -57,10 +57,11 @@ def plan(configs: list[ExperimentConfig], workers: int, *, share_lanes: bool = T
          max_exhaustive: int = 8) -> list[list[list[ExperimentConfig]]]:
     """Per worker, the groups it runs one after the other (each group one env).
 
-    Exhaustive up to ``max_exhaustive`` experiments; beyond, experiments run alone and are
-    assigned longest first to the least-loaded worker.
+    Exhaustive up to ``max_exhaustive`` experiments; beyond (a sweep), the experiments that can
+    share an env form one group each (``share_lanes=False``: every experiment alone), and the
+    groups are assigned longest first to the least-loaded worker.
 
-    Example:
+    Examples:
         >>> from safe_rl.training import ExperimentConfig
         >>> long = ExperimentConfig(name="long", algorithm="sarsa", paper_end_time=60.0)
         >>> short = [ExperimentConfig(name=f"s{i}", algorithm="sarsa", seed=i, paper_end_time=20.0)
@@ -69,8 +70,15 @@ def plan(configs: list[ExperimentConfig], workers: int, *, share_lanes: bool = T
         [[['long']], [['s0', 's1', 's2']]]
     """
     workers = max(1, min(workers, len(configs)))
-    if not share_lanes or len(configs) > max_exhaustive:
+    if not share_lanes:
         return _longest_first([[c] for c in configs], workers)
+    if len(configs) > max_exhaustive:
+        groups = group_configs(configs)
+        while len(groups) < workers and max(len(g) for g in groups) > 1:  # no core idle for want of a group
+            big = max(groups, key=len)
+            groups.remove(big)
+            groups += [big[:len(big) // 2], big[len(big) // 2:]]
+        return _longest_first(groups, workers)
     best, best_cost = None, (float("inf"), float("inf"))
     for partition in _partitions(list(configs)):
         if any(len({lane_key(c) for c in group}) > 1 for group in partition):

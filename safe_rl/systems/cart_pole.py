@@ -97,7 +97,7 @@ class CartPoleParams:
 class CartPole(ControlAffineSystem):
     """The cart-pole swing-up with the energy CLF and damping-gain family (see the module).
 
-    Example:
+    Examples:
         >>> import torch
         >>> from safe_rl.systems import CartPole
         >>> cp = CartPole()

@@ -20,7 +20,7 @@ def admissible_interval(lf: torch.Tensor, lg: torch.Tensor, lyapunov: torch.Tens
     torque. With ``lg = 0`` the interval is the whole box if ``lf ≤ −α·L`` (else empty, both
     ends at ``low``).
 
-    Example:
+    Examples:
         >>> import torch
         >>> lo, hi, ok = admissible_interval(torch.tensor([1.0]), torch.tensor([2.0]), torch.tensor([1.0]),
         ...                                  0.5, -1.0, 1.0)

@@ -75,7 +75,7 @@ def minimum_time_to_origin(position: float, velocity: float, u_max: float = 1.0)
     The switching curve is ``p = −v|v|/(2·u_max)``; above it the optimal control is
     ``−u_max`` then ``+u_max``, below it the reverse.
 
-    Example:
+    Examples:
         >>> minimum_time_to_origin(1.0, 0.0)  # 2·√(p/u_max) from rest
         2.0
     """
@@ -91,7 +91,7 @@ def minimum_time_to_origin(position: float, velocity: float, u_max: float = 1.0)
 class DoubleIntegrator(ControlAffineSystem):
     """``p̈ = u`` with the admissible-interval family ``κ(x, w) = lo + w·(hi − lo)`` (see the module).
 
-    Example:
+    Examples:
         >>> import torch
         >>> from safe_rl.systems import DoubleIntegrator
         >>> di = DoubleIntegrator()

@@ -86,7 +86,7 @@ class Pendulum(ControlAffineSystem):
     energy pump. The trial limit (``max_steps``, 400 s by default) lies well beyond the slowest
     member of the family (``w = 0.05·u_max`` reaches G1 in about 170 s).
 
-    Example:
+    Examples:
         >>> import torch
         >>> from safe_rl.systems import Pendulum
         >>> p = Pendulum()

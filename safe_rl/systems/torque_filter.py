@@ -26,7 +26,7 @@ from safe_rl.systems.clf_interval import admissible_interval
 class RawTorque(ControlAffineSystem):
     """``system`` with its (single) torque as the action, clipped to the bounds and nothing more.
 
-    Example:
+    Examples:
         >>> import torch
         >>> from safe_rl.systems import Pendulum
         >>> from safe_rl.systems.torque_filter import RawTorque
@@ -108,7 +108,7 @@ class CLFFilteredTorque(RawTorque):
             applies). The pendulum needs it: its ``L`` is negative above the upright energy, and
             ``L̇ ≤ 0`` there would forbid ever braking.
 
-    Example:
+    Examples:
         >>> import torch
         >>> from safe_rl.systems import DoubleIntegrator
         >>> from safe_rl.systems.torque_filter import CLFFilteredTorque

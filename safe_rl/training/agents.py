@@ -31,7 +31,14 @@ def make_rbf(system: ControlAffineSystem, cfg: ExperimentConfig, *, outputs: int
                          "state dimensions")
     return RBFNetwork(low, high, cfg.rbf.centers, system.periods, width_scale=cfg.rbf.width_scale,
                       num_outputs=outputs, num_lanes=lanes, normalize=cfg.rbf.normalize, init=init,
-                      device=device)
+                      periodic_offset=cfg.rbf.periodic_offset, device=device)
+
+
+def _flat_start(net: RBFNetwork, system: ControlAffineSystem, value: float, device) -> None:
+    """Equal weights, scaled so that every output's mean over the feature box is ``value``."""
+    with torch.no_grad():
+        mean_activation = net.features(_grid_states(system, device)).sum(-1).mean()
+        net.weight.fill_(float(value / mean_activation))
 
 
 @dataclass
@@ -196,10 +203,7 @@ def build_agent(cfg: ExperimentConfig, system: ControlAffineSystem, generator: t
     lanes = cfg.runs
     if cfg.algorithm == "cacla":
         actor = make_rbf(system, cfg, outputs=1, lanes=lanes, init=0.0, device=device)
-        with torch.no_grad():  # equal weights, scaled so the mean output over the box is actor_init
-            target = cfg.cacla.actor_init * system.param_unit
-            mean_activation = actor.features(_grid_states(system, device)).sum(-1).mean()
-            actor.weight.fill_(float(target / mean_activation))
+        _flat_start(actor, system, cfg.cacla.actor_init * system.param_unit, device)
         critic = make_rbf(system, cfg, outputs=1, lanes=lanes, init=0.0, device=device)
         actor_m = TensorDictModule(actor, ["observation"], ["param_mean"])
         critic_m = TensorDictModule(critic, ["observation"], ["state_value"])
@@ -211,6 +215,8 @@ def build_agent(cfg: ExperimentConfig, system: ControlAffineSystem, generator: t
         return Agent(cfg, policy, loss, {"actor": actor, "critic": critic}, noise, fast=fast)
     k = len(cfg.sarsa.values)
     q = make_rbf(system, cfg, outputs=k, lanes=lanes, init=0.0, device=device)
+    if cfg.sarsa.q_init != 0.0:
+        _flat_start(q, system, cfg.sarsa.q_init, device)
     q_m = TensorDictModule(q, ["observation"], ["action_value"])
     loss = SARSALoss(q_m, gamma=cfg.gamma)
     greedy = EpsilonGreedy(generator=generator, tie_break=cfg.sarsa.tie_break)

@@ -33,7 +33,8 @@ class SarsaConfig:
     epsilon_start: float = 0.1  # ε-greedy exploration at trial 1 ...
     epsilon_end: float = 0.0  # ... linearly to this at the last trial
     values: list[float] = field(default_factory=lambda: [0.5, 1.0])  # the two w, in units of system.param_unit
-    tie_break: Literal["random", "first"] = "random"  # greedy ties (all of Q starts at 0): random or lowest index
+    tie_break: Literal["random", "first"] = "random"  # greedy ties (all of Q starts equal): random or lowest index
+    q_init: float = 0.0  # initial Q of every action, as the mean over the feature box (equal weights)
 
     def validate(self) -> None:
         _check(0 < self.alpha <= 1, "alpha", "must lie in (0, 1]")
@@ -41,6 +42,7 @@ class SarsaConfig:
                "and epsilon_end must satisfy 0 <= epsilon_end <= epsilon_start <= 1")
         _check(len(self.values) >= 1 and all(v > 0 and math.isfinite(v) for v in self.values), "values",
                "must be a non-empty list of finite numbers > 0")
+        _check(math.isfinite(self.q_init) and abs(self.q_init) <= 1e6, "q_init", "must be a finite number in [-1e6, 1e6]")
 
 
 @dataclass
@@ -69,11 +71,13 @@ class RBFConfig:
     centers: list[int] = field(default_factory=lambda: [34, 31])  # units per state dimension (1054)
     width_scale: float = 1.0  # σ_j = (width_scale · spacing_j)², see REPRODUCTION.md
     normalize: bool = False  # divide activations by their sum
+    periodic_offset: float = 0.0  # first centre of an angle at low + offset·spacing (0.5: between grid points)
 
     def validate(self) -> None:
         _check(len(self.centers) >= 1 and all(isinstance(c, int) and c >= 1 for c in self.centers), "centers",
                "must be a list of positive integers")
-        _check(self.width_scale > 0, "width_scale", "must be > 0")
+        _check(0 < self.width_scale <= 100, "width_scale", "must lie in (0, 100]")
+        _check(0 <= self.periodic_offset < 1, "periodic_offset", "must lie in [0, 1)")
 
 
 @dataclass

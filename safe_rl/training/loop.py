@@ -17,7 +17,7 @@ import logging
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import TYPE_CHECKING, Callable, Sequence
 
 import torch
 from tensordict import TensorDict
@@ -31,6 +31,9 @@ from safe_rl.training.checkpoint import CheckpointError, check_run_state, load_c
 from safe_rl.training.config import ExperimentConfig
 from safe_rl.training.lane_groups import lane_slices, merged_config
 from safe_rl.training.records import TrialRecords
+
+if TYPE_CHECKING:
+    from torchrl.record.loggers import Logger
 
 log = logging.getLogger(__name__)
 
@@ -284,7 +287,7 @@ class _Run:
 
 def train(cfg: ExperimentConfig, *, device: str | torch.device = "cpu", checkpoint: str | Path | None = None,
           resume: bool = False, progress: bool | Callable[[int, int], None] = True,
-          max_env_steps: int | None = None, fast: bool = True, logger=None) -> TrainResult:
+          max_env_steps: int | None = None, fast: bool = True, logger: Logger | None = None) -> TrainResult:
     """Train ``cfg.runs`` independent runs of ``cfg`` for ``cfg.trials`` trials each.
 
     Args:
@@ -302,7 +305,7 @@ def train(cfg: ExperimentConfig, *, device: str | torch.device = "cpu", checkpoi
             ...): every finished trial's end-time, return, mean ``w``, steps, violations and
             corrections as ``run<i>/<field>`` scalars at step = the trial's number.
 
-    Example:
+    Examples:
         >>> from safe_rl.training import ExperimentConfig, train
         >>> cfg = ExperimentConfig(algorithm="sarsa", runs=2, trials=2)
         >>> cfg.integrator.compile = False
@@ -317,7 +320,7 @@ def train(cfg: ExperimentConfig, *, device: str | torch.device = "cpu", checkpoi
 def train_lanes(configs: Sequence[ExperimentConfig], *, device: str | torch.device = "cpu",
                 checkpoint: str | Path | None = None, resume: bool = False,
                 progress: bool | Callable[[int, int], None] = True, max_env_steps: int | None = None,
-                fast: bool = True, logger=None) -> list[TrainResult]:
+                fast: bool = True, logger: Logger | None = None) -> list[TrainResult]:
     """Train several lane-compatible experiments as blocks of lanes of one env.
 
     Each experiment keeps its own seed and random stream, so its records equal those of
@@ -325,7 +328,7 @@ def train_lanes(configs: Sequence[ExperimentConfig], *, device: str | torch.devi
     compatible: :func:`safe_rl.training.lane_groups.check_compatible`. Arguments as for
     :func:`train`; one checkpoint holds the whole group.
 
-    Example:
+    Examples:
         >>> from safe_rl.training import ExperimentConfig, train_lanes
         >>> a = ExperimentConfig(name="a", algorithm="sarsa", runs=2, trials=2, seed=1)
         >>> b = ExperimentConfig(name="b", algorithm="sarsa", runs=1, trials=2, seed=2)

@@ -42,7 +42,7 @@ class CLFSafetyFilter(Transform):
         action_key: the torque entry.
         observation_key: the state entry.
 
-    Example:
+    Examples:
         >>> import torch
         >>> import safe_rl
         >>> env = safe_rl.make_env("double_integrator", num_envs=2, action="torque", safety_filter=0.25)

@@ -20,7 +20,7 @@ class DiscreteParameter(Transform):
     outside ``[0, K)`` becomes NaN, which ``LyapunovConstraint`` then maps to its fallback and
     counts as a correction: nothing invalid reaches the system.
 
-    Example:
+    Examples:
         >>> import torch
         >>> from torchrl.envs import Compose, TransformedEnv
         >>> from safe_rl.envs import CLFEnv

@@ -32,7 +32,7 @@ AUDIT_KEYS = ("lyapunov_before", "lyapunov", "lyapunov_decrease", "lyapunov_viol
 def sanitize_param(action: torch.Tensor, low: float, high: float, fallback: float):
     """Map any action into ``[low, high]``; returns ``(w, corrected)``.
 
-    Example:
+    Examples:
         >>> import torch
         >>> a = torch.tensor([[float("nan")], [-1.0], [0.2], [9.0]], dtype=torch.float64)
         >>> w, c = sanitize_param(a, 0.01, 0.45, 0.225)
@@ -56,7 +56,7 @@ class LyapunovConstraint(Transform):
         action_key: the agent's action entry.
         observation_key: the state entry ``L`` is computed from.
 
-    Example:
+    Examples:
         >>> import torch
         >>> from torchrl.envs import TransformedEnv
         >>> from safe_rl.envs import CLFEnv

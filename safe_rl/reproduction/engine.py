@@ -1,0 +1,204 @@
+"""Ray as the execution engine: groups of experiments as Ray tasks, one core each.
+
+:func:`run_groups` is what ``safe-rl reproduce`` and ``safe-rl sweep`` run on. Each group (one
+experiment, or lane-compatible experiments that share one env, see
+:mod:`safe_rl.training.lane_groups`) is one Ray task that trains through
+:func:`safe_rl.training.train_lanes` and checkpoints under ``out_dir``; its records come back to
+this process, which writes them (so a cluster's nodes need ``out_dir`` on a shared filesystem
+only for mid-run resumes, not for the results).
+
+Ray runs locally by default (``ray.init`` with this machine's cores: nothing to start by hand);
+``address`` joins a running cluster (``"auto"`` or ``"ray://host:10001"``). If the driver is
+killed, Ray ends its tasks with it, so a ``--resume`` never races an orphaned worker on the same
+checkpoint. Progress reaches the driver through a small Ray actor that every task updates.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Sequence
+
+from safe_rl.training.config import ExperimentConfig
+from safe_rl.training.lane_groups import group_name, merged_config
+from safe_rl.training.records import TrialRecords
+
+log = logging.getLogger(__name__)
+
+#: seconds between two progress reports of a task (and between two polls of the driver)
+PROGRESS_SECONDS = 0.5
+
+
+@dataclass
+class MemberResult:
+    """What one experiment of a finished group brings back."""
+
+    config: ExperimentConfig
+    records: TrialRecords
+    seconds: float  # the group's wall time (the members of a group share it)
+    env_steps: int
+    lane_steps: int
+    trained_with: str  # the group's name
+
+
+def connect(address: str | None = None, cpus: int | None = None) -> dict:
+    """Start local Ray (``cpus`` cores, default all) or join the cluster at ``address``.
+
+    Reuses a Ray this process has already started. Returns the cluster's resources.
+    """
+    import ray
+
+    if not ray.is_initialized():
+        kwargs = {"include_dashboard": False, "logging_level": logging.WARNING, "log_to_driver": True}
+        if address:
+            if cpus is not None:
+                raise ValueError("--workers sets the cores of a local Ray; a cluster has its own (drop --address "
+                                 "or --workers)")
+            try:
+                ray.init(address=address, **kwargs)
+            except (ConnectionError, RuntimeError, ValueError) as err:
+                raise ValueError(f"--address {address}: cannot join a Ray cluster ({err})") from None
+        else:
+            cores = cpus or os.cpu_count() or 1
+            # a small object store: results are a few MB of records
+            ray.init(num_cpus=cores, object_store_memory=100 * 1024**2, **kwargs)
+    return ray.cluster_resources()
+
+
+def _progress_actor():
+    import ray
+
+    @ray.remote(num_cpus=0)
+    class Progress:
+        """``name → (done, total)`` trials of every running group."""
+
+        def __init__(self) -> None:
+            self.state: dict[str, tuple[int, int]] = {}
+
+        def update(self, name: str, done: int, total: int) -> None:
+            self.state[name] = (done, total)
+
+        def snapshot(self) -> dict[str, tuple[int, int]]:
+            return dict(self.state)
+
+    return Progress.remote()
+
+
+def train_group(group: Sequence[ExperimentConfig], checkpoint: Path, *, resume: bool, device: str,
+                progress: Callable[[int, int], None] | bool = False) -> list[MemberResult]:
+    """Train one group in this process (what a task runs); resumes from ``checkpoint`` if asked."""
+    from safe_rl.training.loop import train_lanes
+
+    checkpoint.parent.mkdir(parents=True, exist_ok=True)
+    results = train_lanes(list(group), device=device, checkpoint=checkpoint,
+                          resume=resume and checkpoint.is_file(), progress=progress)
+    return [MemberResult(r.config, r.records, r.seconds, r.env_steps, r.lane_steps, group_name(group))
+            for r in results]
+
+
+def _task(group, checkpoint: str, resume: bool, device: str, progress, driver_path: list[str],
+          systems: dict) -> list[MemberResult]:
+    """The body of a Ray task: the driver's import path and plug-in systems, one thread, train."""
+    import torch
+
+    from safe_rl.systems.registry import SYSTEMS
+
+    for entry in driver_path:  # a system module next to the driver's script imports here too
+        if entry not in sys.path:
+            sys.path.append(entry)
+    for name, factory in systems.items():
+        SYSTEMS.setdefault(name, factory)
+    torch.set_num_threads(1)
+    name = group_name(group)
+    total = merged_config(group).runs * merged_config(group).trials
+    last = [0.0]
+
+    def report(done: int, total_: int) -> None:
+        now = time.monotonic()
+        if progress is not None and (now - last[0] >= PROGRESS_SECONDS or done == total_):
+            last[0] = now
+            progress.update.remote(name, done, total_)
+
+    if progress is not None:
+        progress.update.remote(name, 0, total)
+    return train_group(group, Path(checkpoint), resume=resume, device=device, progress=report)
+
+
+def run_groups(groups: Sequence[Sequence[ExperimentConfig]], checkpoints: Sequence[Path], *,
+               resume: bool = False, device: str = "cpu", progress: bool = True, address: str | None = None,
+               cpus: int | None = None, on_result: Callable[[list[MemberResult]], None] | None = None,
+               while_waiting: Callable[[], object] | None = None) -> list[MemberResult]:
+    """Train every group as a Ray task (in the order given: put the longest first).
+
+    ``checkpoints[i]`` is group ``i``'s checkpoint file. ``on_result`` is called in this
+    process with each group's results as soon as the group finishes (e.g. to write its records:
+    a later ``--resume`` then need not redo it). ``while_waiting`` is called once here, when a
+    group has finished and no group is left to start (a core is idle then). A failing group
+    cancels the others and its error is raised here as the original exception.
+    """
+    import ray
+
+    from safe_rl.systems.registry import SYSTEMS
+
+    if len(groups) != len(checkpoints):
+        raise ValueError(f"{len(groups)} groups but {len(checkpoints)} checkpoints")
+    cores = int(connect(address, cpus).get("CPU", 1))
+    used = {c.system for g in groups for c in g}
+    systems = {name: SYSTEMS[name] for name in used if name in SYSTEMS}
+    tracker = _progress_actor() if progress else None
+    remote = ray.remote(num_cpus=1, max_retries=0)(_task)
+    pending = {remote.remote(list(g), str(ckpt), resume, device, tracker, list(sys.path), systems): g
+               for g, ckpt in zip(groups, checkpoints)}
+    bars = _Bars() if progress else None
+    results: list[MemberResult] = []
+    waited = while_waiting is None
+    try:
+        while pending:
+            done, _ = ray.wait(list(pending), num_returns=1, timeout=PROGRESS_SECONDS)
+            for ref in done:
+                pending.pop(ref)
+                try:
+                    member_results = ray.get(ref)
+                except ray.exceptions.RayTaskError as err:
+                    raise err.as_instanceof_cause() from None
+                results += member_results
+                if on_result is not None:
+                    on_result(member_results)
+            if bars is not None:
+                bars.show(ray.get(tracker.snapshot.remote()))
+            if not waited and results and 0 < len(pending) < cores:  # a core is idle
+                waited = True
+                while_waiting()
+    except BaseException:
+        for ref in pending:
+            ray.cancel(ref, force=True)
+        raise
+    finally:
+        if bars is not None:
+            bars.close()
+    return results
+
+
+class _Bars:
+    """One tqdm bar per group, created when the group reports first."""
+
+    def __init__(self) -> None:
+        self.bars: dict[str, object] = {}
+
+    def show(self, state: dict[str, tuple[int, int]]) -> None:
+        from tqdm import tqdm
+
+        for name, (done, total) in state.items():
+            if name not in self.bars:
+                self.bars[name] = tqdm(total=total, desc=f"{name:>7}", unit="trial", position=len(self.bars),
+                                       dynamic_ncols=True, smoothing=0.05, leave=True)
+            bar = self.bars[name]
+            bar.update(done - bar.n)
+
+    def close(self) -> None:
+        for bar in self.bars.values():
+            bar.close()

@@ -1,0 +1,134 @@
+"""``safe-rl sweep``: train every point of a sweep file on Ray, resumably, then tabulate.
+
+Layout of ``--out``::
+
+    sweep.json             the sweep's digest and points (written first; --resume checks it)
+    <point>/checkpoint.pt  while a point trains
+    <point>/records.npz    its per-trial records, once finished
+    <point>/result.json    its summary, written last: a point with one is finished
+    summary.csv/.md        one row per point
+    effects.png            the main effect of each swept key
+    paper_fit.md           per point of the file, how close the experiments come to the paper's
+                           values (when every base experiment names one), closest first
+
+Finished points are never trained again: a resumed sweep (``--resume``, e.g. after
+``kill -9`` of the driver) trains the unfinished ones from their last checkpoints and leaves the
+finished points' files as they were.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+from pathlib import Path
+
+from safe_rl.reproduction.engine import MemberResult, run_groups
+from safe_rl.reproduction.runner import experiment_paths, write_records
+from safe_rl.reproduction.schedule import group_cost, plan
+from safe_rl.sweeps.report import paper_fit, point_row, write_effects, write_paper_fit, write_summary
+from safe_rl.sweeps.spec import Sweep, SweepPoint, load_sweep
+from safe_rl.training.lane_groups import group_name
+
+log = logging.getLogger(__name__)
+
+MANIFEST = "sweep.json"
+
+
+def _write_json(path: Path, data) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(data, indent=1, default=str, allow_nan=False) + "\n")
+    os.replace(tmp, path)
+
+
+def _manifest(sweep: Sweep) -> dict:
+    return {"sweep": str(sweep.path), "digest": sweep.digest, "swept": sweep.swept,
+            "points": [{"name": p.name, "base": p.base, "overrides": p.overrides} for p in sweep.points]}
+
+
+def _check_out(out_dir: Path, sweep: Sweep, resume: bool) -> None:
+    """Refuse to mix two sweeps in one folder, or to start over on a sweep without --resume."""
+    if out_dir.exists() and not out_dir.is_dir():
+        raise ValueError(f"--out {out_dir} is a file, not a folder")
+    manifest = out_dir / MANIFEST
+    if not manifest.exists():
+        if resume:
+            raise ValueError(f"--resume: no sweep in {out_dir} (no {MANIFEST})")
+        if out_dir.is_dir() and any(out_dir.iterdir()):
+            raise ValueError(f"--out {out_dir} is not empty; give a new folder for a new sweep")
+        return
+    if not resume:
+        raise ValueError(f"{out_dir} holds a sweep already; --resume continues it (or give a new folder)")
+    try:
+        digest = json.loads(manifest.read_text())["digest"]
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        raise ValueError(f"--resume: {manifest} is unreadable ({err}); it was not written by safe-rl sweep") from None
+    if digest != sweep.digest:
+        raise ValueError(f"--resume: {sweep.path} defines other points than the sweep in {out_dir} "
+                         f"(digest {sweep.digest} vs {digest}); give a new folder for a changed sweep")
+
+
+def finished(out_dir: Path, point: SweepPoint) -> dict | None:
+    """The point's ``result.json`` if it finished (and its records are there), else ``None``."""
+    records, _ = experiment_paths(out_dir, point.name)
+    result = records.parent / "result.json"
+    if not (result.is_file() and records.is_file()):
+        return None
+    try:
+        return json.loads(result.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def run_sweep(path: str | Path, out_dir: str | Path, *, resume: bool = False, address: str | None = None,
+              workers: int | None = None, device: str = "cpu", progress: bool = True) -> list[dict]:
+    """Train every unfinished point of the sweep at ``path`` into ``out_dir``; one row per point.
+
+    Points that differ only in seed, runs (or SARSA's values) train as blocks of lanes of one
+    env (:mod:`safe_rl.training.lane_groups`); the groups run as Ray tasks
+    (:func:`safe_rl.reproduction.engine.run_groups`), longest first.
+
+    A few seconds, plus Ray's start:
+
+    Examples:
+        >>> rows = run_sweep("configs/sweeps/smoke.yaml", "/tmp/smoke-sweep")  # doctest: +SKIP
+    """
+    sweep = load_sweep(path)
+    out_dir = Path(out_dir)
+    if not str(out_dir).strip():
+        raise ValueError("--out must name a folder, got ''")
+    _check_out(out_dir, sweep, resume)
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise ValueError(f"--out {out_dir}: cannot create it ({err.strerror})") from None
+    for p in sweep.points:  # every point's folder inside --out, before anything is written
+        experiment_paths(out_dir, p.name)
+    if not (out_dir / MANIFEST).exists():
+        _write_json(out_dir / MANIFEST, _manifest(sweep))
+    by_name = {p.name: p for p in sweep.points}
+    todo = [p for p in sweep.points if finished(out_dir, p) is None]
+    log.info("%d of %d points to train", len(todo), len(sweep.points))
+
+    def keep(results: list[MemberResult]) -> None:
+        write_records(out_dir, results)
+        for r in results:
+            folder = experiment_paths(out_dir, r.config.name)[0].parent
+            _write_json(folder / "result.json", point_row(by_name[r.config.name], r.records, r.seconds,
+                                                                sweep.swept))
+
+    if todo:
+        cpus = workers or (None if address else max(1, os.cpu_count() or 1))
+        schedule = plan([p.config for p in todo], cpus or len(todo))
+        groups = sorted((g for w in schedule for g in w), key=group_cost, reverse=True)
+        checkpoints = [experiment_paths(out_dir, group_name(g))[1] for g in groups]
+        run_groups(groups, checkpoints, resume=True, device=device, progress=progress, address=address,
+                   cpus=None if address else cpus, on_result=keep)
+    rows = [finished(out_dir, p) for p in sweep.points]
+    missing = [p.name for p, r in zip(sweep.points, rows) if r is None]
+    if missing:
+        raise RuntimeError(f"points without results after the sweep: {', '.join(missing)}")
+    write_summary(rows, sweep.swept, out_dir)
+    write_effects(rows, sweep.swept, out_dir / "effects.png")
+    write_paper_fit(paper_fit(rows, sweep.same_as, sweep.indices), out_dir)
+    return rows
