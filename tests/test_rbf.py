@@ -128,3 +128,41 @@ def test_features_differentiate_in_the_input_and_match_the_no_grad_values():
         assert torch.equal(net.features(x.detach()), phi.detach())
     phi.sum().backward()
     assert x.grad is not None and torch.isfinite(x.grad).all() and x.grad.abs().sum() > 0
+
+
+def test_periodic_offset_moves_the_angle_centres_by_a_fraction_of_the_spacing():
+    import math
+
+    import torch
+
+    from safe_rl.modules import RBFNetwork
+
+    base = RBFNetwork([-math.pi, -3], [math.pi, 3], [34, 31], [2 * math.pi, None])
+    half = RBFNetwork([-math.pi, -3], [math.pi, 3], [34, 31], [2 * math.pi, None], periodic_offset=0.5)
+    spacing = 2 * math.pi / 34
+    assert torch.allclose(half.centers_0 - base.centers_0, torch.full((34,), 0.5 * spacing, dtype=torch.float64))
+    assert torch.equal(half.centers_1, base.centers_1)  # the non-periodic dimension is unchanged
+    # a state on a default centre is now halfway between two: its largest activation falls to e^{-1/4}
+    x = base.centers_0[5:6].reshape(1, 1)
+    x = torch.cat([x, torch.zeros(1, 1, dtype=torch.float64)], -1)
+    assert float(base.features(x).max()) == pytest.approx(1.0)
+    assert float(half.features(x).max()) == pytest.approx(math.exp(-0.25))
+    with pytest.raises(ValueError, match="periodic_offset"):
+        RBFNetwork([0.0], [1.0], [3], [1.0], periodic_offset=1.0)
+
+
+def test_q_init_starts_every_action_at_that_mean_value_and_keeps_ties():
+    import torch
+
+    from safe_rl.systems import Pendulum
+    from safe_rl.training import ExperimentConfig
+    from safe_rl.training.agents import _grid_states, build_agent
+
+    cfg = ExperimentConfig(algorithm="sarsa", runs=2)
+    cfg.sarsa.q_init = -2.0
+    agent = build_agent(cfg, Pendulum(), torch.Generator().manual_seed(0), "cpu")
+    q = agent.networks["qvalue"]
+    grid = _grid_states(Pendulum(), "cpu").expand(2, -1, -1)
+    values = q(grid)
+    assert float(values.mean()) == pytest.approx(-2.0)
+    assert torch.equal(values[..., 0], values[..., 1])  # equal weights: the greedy choice is still a tie

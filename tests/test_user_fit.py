@@ -74,3 +74,40 @@ def test_a_float32_action_is_applied_in_the_specs_dtype():
     out = env.step(td)["next"]
     assert out["applied_param"].dtype == env.action_spec.dtype == torch.float64
     assert out["applied_param"][0, 0].item() == pytest.approx(0.2, rel=1e-7)
+
+
+@pytest.mark.parametrize("system,kwargs", [("pendulum", {}), ("double_integrator", {}),
+                                           ("pendulum", {"action": "torque", "safety_filter": 0.0})])
+def test_a_float32_env_end_to_end(system, kwargs):
+    """Specs, observations, rewards and actions in float32; a float32 nn.Linear policy plugs in."""
+    from tensordict.nn import TensorDictModule
+    from torchrl.envs.utils import check_env_specs
+
+    env = safe_rl.make_env(system, num_envs=3, dtype=torch.float32, **kwargs)
+    check_env_specs(env)
+    assert env.full_action_spec["action"].dtype == torch.float32
+    floats = [spec.dtype for spec in env.observation_spec.values(True, True) if spec.dtype.is_floating_point]
+    assert floats and set(floats) == {torch.float32}
+    policy = TensorDictModule(torch.nn.Linear(env.observation_spec["observation"].shape[-1], 1),
+                              ["observation"], ["action"])  # float32 weights, no DoubleToFloat by hand
+    rollout = env.rollout(6, policy)
+    assert rollout["next", "observation"].dtype == torch.float32 and rollout["next", "reward"].dtype == torch.float32
+    assert not rollout["next", "lyapunov_violation"].any()
+
+
+def test_a_float32_env_integrates_in_float64_and_ends_where_float64_does():
+    def end_time(dtype):
+        env = safe_rl.make_env("pendulum", num_envs=1, dtype=dtype)
+        td = env.reset()
+        for _ in range(200):
+            td["action"] = torch.full((1, 1), 0.225, dtype=dtype)
+            nxt = env.step(td)["next"]
+            if nxt["terminated"].any():
+                return float(nxt["time"])
+            td = nxt
+        raise AssertionError("no goal entry")
+
+    # measured: 0.018 ms apart (the float32 rounding of the handed-back state and of the time)
+    assert abs(end_time(torch.float32) - end_time(torch.float64)) < 1e-4
+    with pytest.raises(ValueError, match="float32 or torch.float64"):
+        safe_rl.make_env("pendulum", dtype=torch.float16)

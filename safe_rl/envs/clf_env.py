@@ -172,6 +172,7 @@ class CLFEnv(EnvBase):
         """The arithmetic of :meth:`_step` on plain tensors: the ``next`` entries by key."""
         if action.shape != x.shape[:-1] + (1,):
             raise ValueError(f"action must have shape {tuple(x.shape[:-1]) + (1,)}, got {tuple(action.shape)}")
+        x, t = x.to(self.dtype), t.to(self.dtype)  # a float32 view of the env hands in rounded states
         w = self.clamp_param(action)
         result = self.integrator(x, w)
         hit = result.hit.unsqueeze(-1)

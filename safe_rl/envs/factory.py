@@ -6,7 +6,7 @@ from collections.abc import Sequence
 from typing import Any, Literal
 
 import torch
-from torchrl.envs import Compose, TransformedEnv
+from torchrl.envs import Compose, DoubleToFloat, TransformedEnv
 
 from safe_rl.envs.clf_env import CLFEnv
 from safe_rl.integration.integrator import IntegratorConfig
@@ -20,7 +20,8 @@ def make_env(system: str | ControlAffineSystem = "pendulum", num_envs: int = 1, 
              integrator: IntegratorConfig | dict | None = None, device: torch.device | str = "cpu",
              discrete_values: Sequence[float] | torch.Tensor | None = None, tolerance: float = 5e-5,
              max_steps: int | None = None, action: Literal["parameter", "torque"] = "parameter",
-             safety_filter: float | None = None, **system_kwargs: Any) -> TransformedEnv:
+             safety_filter: float | None = None, dtype: torch.dtype = torch.float64,
+             **system_kwargs: Any) -> TransformedEnv:
     """Build the CLF-constrained env: ``CLFEnv`` + ``LyapunovConstraint`` (+ ``DiscreteParameter``).
 
     With ``action="torque"`` the agent sends the torque itself instead of the base controller's
@@ -39,6 +40,10 @@ def make_env(system: str | ControlAffineSystem = "pendulum", num_envs: int = 1, 
         max_steps: trial limit in decisions (default: the system's).
         action: ``"parameter"`` (the base controller's ``w``, safe by construction) or ``"torque"``.
         safety_filter: the CLF filter's ``α`` (torque actions only); ``None`` for no filter.
+        dtype: of the specs, observations, rewards and actions the caller sees. The system is
+            integrated and audited in float64 either way; ``torch.float32`` adds TorchRL's
+            ``DoubleToFloat`` as the last transform (a float32 policy plugs in directly), and each
+            step starts from the float32-rounded state it is handed back.
         **system_kwargs: forwarded to the system's constructor when ``system`` is a name.
 
     Examples:
@@ -47,6 +52,8 @@ def make_env(system: str | ControlAffineSystem = "pendulum", num_envs: int = 1, 
         >>> env.batch_size
         torch.Size([8])
     """
+    if dtype not in (torch.float32, torch.float64):
+        raise ValueError(f"dtype must be torch.float32 or torch.float64, got {dtype!r}")
     if isinstance(system, str):
         system = make_system(system, **system_kwargs)
     elif system_kwargs:
@@ -67,4 +74,6 @@ def make_env(system: str | ControlAffineSystem = "pendulum", num_envs: int = 1, 
         transforms.append(CLFSafetyFilter(safety_filter))
     if discrete_values is not None:
         transforms.append(DiscreteParameter(discrete_values))
+    if dtype == torch.float32:
+        transforms.append(DoubleToFloat())
     return TransformedEnv(base, Compose(*transforms))
