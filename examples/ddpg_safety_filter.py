@@ -18,7 +18,10 @@ position; the env's own ``−1`` per decision gives DDPG nothing to follow at th
 episode reaches the top by chance). An episode ends at the goal or after ``--max-steps``.
 
     python examples/ddpg_safety_filter.py --out docs/ddpg_safety_filter.png   # ~ a few minutes
-    python examples/ddpg_safety_filter.py --frames 400 --envs 4               # a smoke run
+    python examples/ddpg_safety_filter.py --frames 800 --envs 4 --max-steps 40 --warmup 200   # a smoke run
+
+The printed counts of violations and interventions cover every step of the run, finished
+episodes or not.
 """
 
 from __future__ import annotations
@@ -91,8 +94,12 @@ def build(filtered: bool, num_envs: int, *, max_steps: int = 200, sigma: float =
 
 @dataclass
 class Episodes:
-    """Per finished episode: return, decisions, CLF violations, filter interventions, reached the goal."""
+    """Per finished episode: return, decisions, CLF violations, filter interventions, reached the goal;
+    and the totals over every step of the run (unfinished episodes included)."""
 
+    total_steps: int = 0
+    total_violations: int = 0
+    total_interventions: int = 0
     returns: list[float] = field(default_factory=list)
     steps: list[int] = field(default_factory=list)
     violations: list[int] = field(default_factory=list)
@@ -127,9 +134,14 @@ def train(filtered: bool, *, frames: int, num_envs: int, seed: int = 0, warmup: 
         buffer.extend(batch)
         ret += nxt["reward"].squeeze(-1).cpu()
         steps += 1
-        viol += nxt["lyapunov_violation"].squeeze(-1).cpu().long()
+        step_viol = nxt["lyapunov_violation"].squeeze(-1).cpu().long()
+        viol += step_viol
+        episodes.total_steps += batch.numel()
+        episodes.total_violations += int(step_viol.sum())
         if filtered:
-            inter += nxt["filter_intervened"].squeeze(-1).cpu().long()
+            step_inter = nxt["filter_intervened"].squeeze(-1).cpu().long()
+            inter += step_inter
+            episodes.total_interventions += int(step_inter.sum())
         done = nxt["done"].squeeze(-1).cpu()
         for lane in done.nonzero().flatten().tolist():
             episodes.returns.append(float(ret[lane]))
@@ -199,8 +211,10 @@ def main(argv: list[str] | None = None) -> int:
         results[label] = ep
         n = len(ep.returns)
         mean_ret = sum(ep.returns) / n if n else float("nan")
-        print(f"{label}: {n} episodes, {sum(ep.violations)} violations, {sum(ep.interventions)} interventions, "
-              f"{sum(ep.reached)} reached the top, mean return {mean_ret:.1f}")
+        print(f"{label}: {ep.total_violations} violations and {ep.total_interventions} interventions in "
+              f"{ep.total_steps} steps; {n} episodes finished, {sum(ep.reached)} reached the top, "
+              f"mean return {mean_ret:.1f}" + ("" if n else " (no episode finished: raise --frames or lower "
+                                                           "--max-steps)"))
     if args.out is not None:
         plot(results, args.out)
         args.out.with_suffix(".json").write_text(json.dumps({k: asdict(v) for k, v in results.items()}, indent=1))

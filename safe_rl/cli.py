@@ -140,6 +140,10 @@ def _sweep(args: argparse.Namespace) -> int:
     return 0
 
 
+#: the most each size option of ``safe-rl bound`` may ask for (minutes of work at most here)
+BOUND_LIMITS = {"intervals": 2000, "directions": 1_000_000, "family_values": 257}
+
+
 def _bound(args: argparse.Namespace) -> int:
     from pathlib import Path
 
@@ -149,10 +153,10 @@ def _bound(args: argparse.Namespace) -> int:
     from safe_rl.price_of_safety import price_of_safety
     from safe_rl.result_cache import ResultCache
 
-    for name in ("intervals", "directions", "family_values"):
+    for name, most in BOUND_LIMITS.items():  # each bounds the work (and memory) of one part
         value = getattr(args, name)
-        if value is not None and value < 1:
-            raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {value}")
+        if value is not None and not 1 <= value <= most:
+            raise ValueError(f"--{name.replace('_', '-')} must lie in [1, {most}], got {value}")
     if not 2 <= args.grid <= 10_000:
         raise ValueError(f"--grid must lie in [2, 10000], got {args.grid}")
     learners = []

@@ -14,6 +14,26 @@ if os.environ.get("PYTEST_XDIST_WORKER"):  # one thread per worker: the workers 
     torch.set_num_threads(1)
 
 
+def pytest_addoption(parser):
+    parser.addoption("--long", action="store_true",
+                     help="run only the checks marked long (minutes each; neither test command runs them)")
+
+
+def pytest_collection_modifyitems(config, items):
+    """``long`` checks run only with ``--long`` (then nothing else runs)."""
+    long_only = config.getoption("--long")
+    skip = pytest.mark.skip(reason="a long check: bash scripts/test.sh --long")
+    kept = []
+    for item in items:
+        is_long = "long" in item.keywords
+        if long_only and not is_long:
+            continue
+        if is_long and not long_only:
+            item.add_marker(skip)
+        kept.append(item)
+    items[:] = kept
+
+
 @pytest.fixture(autouse=True)
 def _deterministic():
     torch.manual_seed(0)

@@ -124,6 +124,15 @@ def test_out_problems_are_one_line_errors(tmp_path, capsys):
         assert needle in err and err.count("\n") == 1, err
 
 
+@pytest.mark.parametrize("flag", [["--directions", "0"], ["--directions", "1000000000"], ["--intervals", "99999"],
+                                  ["--family-values", "100000"], ["--grid", "100000"]])
+def test_bound_sizes_are_bounded(capsys, flag):
+    """Every size option of `safe-rl bound` has a ceiling: no request for hours of work or GBs."""
+    assert main(["bound", "--system", "pendulum", "--quiet", *flag]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and flag[0] in err
+
+
 def test_evaluate_refuses_tolerances_that_cannot_be_trusted(capsys):
     for flag in (["--rtol", "1e300"], ["--rtol", "1e-300"], ["--substeps", "0"]):
         assert main(["evaluate", "--system", "pendulum", "--w", "0.2", "--integrator", "dopri5", *flag]) == 2

@@ -71,11 +71,12 @@ def test_ddpg_safety_filter_example_violates_without_the_filter_only(capsys, tmp
     out = capsys.readouterr().out
     import re
 
-    found = dict(re.findall(r"(without filter|with CLF filter): \d+ episodes, (\d+) violations", out))
+    found = dict(re.findall(r"(without filter|with CLF filter): (\d+) violations", out))
     assert int(found["without filter"]) > 0 and int(found["with CLF filter"]) == 0
     assert png.stat().st_size > 10_000 and png.with_suffix(".json").is_file()
     # the filtered run logged interventions on the same kind of exploration
-    assert int(re.search(r"with CLF filter: .*?, (\d+) interventions", out).group(1)) > 0
+    assert int(re.search(r"with CLF filter: \d+ violations and (\d+) interventions", out).group(1)) > 0
+    assert re.search(r"without filter: \d+ violations and 0 interventions in 96 steps; [1-9]\d* episodes finished", out)
 
 
 def test_ddpg_example_update_trains_both_networks():
