@@ -164,5 +164,5 @@ def test_q_init_starts_every_action_at_that_mean_value_and_keeps_ties():
     q = agent.networks["qvalue"]
     grid = _grid_states(Pendulum(), "cpu").expand(2, -1, -1)
     values = q(grid)
-    assert float(values.mean()) == pytest.approx(-2.0)
+    assert float(values.detach().mean()) == pytest.approx(-2.0)
     assert torch.equal(values[..., 0], values[..., 1])  # equal weights: the greedy choice is still a tie

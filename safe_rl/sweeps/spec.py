@@ -247,11 +247,10 @@ def load_sweep(path: str | Path) -> Sweep:
     Examples:
         >>> import tempfile, pathlib
         >>> folder = pathlib.Path(tempfile.mkdtemp())
-        >>> (folder / "sweep.yaml").write_text(
+        >>> _ = (folder / "sweep.yaml").write_text(
         ...     "base: " + str(pathlib.Path("configs/cacla.yaml").resolve()) + "\\n"
         ...     "overrides: {runs: 2, trials: 3}\\n"
-        ...     "vary: {rbf.width_scale: [0.5, 2.0]}\\n")  # doctest: +ELLIPSIS
-        ...
+        ...     "vary: {rbf.width_scale: [0.5, 2.0]}\\n")
         >>> [(p.name, p.overrides) for p in load_sweep(folder / "sweep.yaml").points]
         [('cacla-p000', {}), ('cacla-p001', {'rbf.width_scale': 0.5}), ('cacla-p002', {'rbf.width_scale': 2.0})]
     """
