@@ -119,7 +119,7 @@ def test_bound_cli_json_is_one_standard_object(capsys, tmp_path):
     assert rows["time_optimal"]["end_time"] <= rows["safe_family"]["end_time"] <= rows["best_constant"]["end_time"]
     assert "extremal scan" in captured.err  # progress on stderr
     assert main(["bound", "--system", "double_integrator", "--directions", "0"]) == 2
-    assert "--directions must be >= 1" in capsys.readouterr().err
+    assert "--directions must lie in [1, " in capsys.readouterr().err
 
 
 @pytest.mark.slow
