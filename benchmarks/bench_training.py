@@ -14,13 +14,17 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
 
-from safe_rl import reference
 from safe_rl.training import ExperimentConfig, train
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
+import reference  # noqa: E402  (the scipy oracle the tests hold the package to)
 
 
 class NumpyRBF:

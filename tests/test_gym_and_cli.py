@@ -13,7 +13,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import safe_rl  # noqa: F401  (registers safe_rl/Pendulum-v0)
-from safe_rl import reference
+import reference
 from safe_rl.cli import main
 
 

@@ -9,7 +9,7 @@ import pytest
 import torch
 from scipy.integrate import solve_ivp
 
-from safe_rl import reference
+import reference
 from safe_rl.integration import Integrator, integrate_dopri5, integrate_rk4
 from safe_rl.integration.integrator import IntegratorConfig
 from safe_rl.systems import Pendulum

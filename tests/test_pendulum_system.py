@@ -10,7 +10,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from safe_rl import reference
+import reference
 from safe_rl.systems import Pendulum, make_system
 
 U_MAX = 0.225

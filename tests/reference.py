@@ -5,9 +5,9 @@ validate the batched integrator against it (``scipy.integrate.solve_ivp``), and 
 uses it as the plain reference the fast training loop is compared with.
 
 Examples:
-    >>> from safe_rl.reference import constant_w_end_time
-    >>> round(constant_w_end_time(0.225), 1) > 0
-    True
+    >>> from reference import constant_w_end_time
+    >>> round(constant_w_end_time(0.225), 2)
+    19.08
 """
 
 from __future__ import annotations
