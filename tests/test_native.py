@@ -9,7 +9,8 @@ import math
 import pytest
 import torch
 
-from safe_rl import make_env, reference
+import reference
+from safe_rl import make_env
 from safe_rl.integration import Integrator
 from safe_rl.integration import native as native_mod
 from safe_rl.integration.integrator import IntegratorConfig
@@ -93,7 +94,7 @@ def test_native_env_steps_like_the_torch_env():
 def test_systems_without_native_code_fall_back_with_a_warning(caplog):
     with caplog.at_level(logging.WARNING):
         env = make_env("double_integrator", num_envs=2, integrator=IntegratorConfig(method="rk4", native=True))
-    assert env.base_env.integrator.native is None
+    assert env.base_env.integrator.native is None and env.base_env.integrator.backend == "eager-rk4"
     assert "no native closed loop" in caplog.text
     env.rollout(3)
 
@@ -110,7 +111,7 @@ def test_a_failed_build_falls_back_and_names_the_compiler(monkeypatch, tmp_path,
             integ = Integrator(p.closed_loop_prepared, p.goal_event, 0.25,
                                IntegratorConfig(method="rk4", native=True), prepare=p.prepare_param,
                                native=p.native_system())
-        assert integ.native is None and "native RK4 unavailable" in caplog.text
+        assert integ.native is None and "it is unavailable" in caplog.text and integ.backend == "eager-rk4"
         assert list(tmp_path.iterdir()) == []  # nothing half-written left behind
     finally:
         native_mod.build.cache_clear()
@@ -220,3 +221,24 @@ def test_a_library_changed_after_its_build_is_rebuilt(monkeypatch, tmp_path, cap
         assert "does not match the digest" in caplog.text
     finally:
         native_mod.build.cache_clear()
+
+
+@pytest.mark.parametrize("system,config,dtype,backend,warns", [
+    ("pendulum", {"method": "rk4", "native": True}, torch.float64, "native-rk4", False),
+    ("pendulum", {"method": "rk4", "native": True}, torch.float32, "eager-rk4", True),
+    ("pendulum", {"method": "rk4"}, torch.float64, "eager-rk4", False),
+    ("pendulum", {"method": "dopri5", "native": True}, torch.float64, "eager-dopri5", False),
+    ("pendulum", {}, torch.float64, "eager-dopri5", False),
+    ("cart_pole", {"method": "rk4", "native": True}, torch.float64, "eager-rk4", True),
+])
+def test_the_backend_is_decided_once_and_stated(caplog, system, config, dtype, backend, warns):
+    """One attribute says what integrates; one log line says it, a warning says why a native ask fell back."""
+    from safe_rl.envs import CLFEnv
+    from safe_rl.systems.registry import make_system
+
+    with caplog.at_level(logging.INFO, logger="safe_rl.integration.integrator"):
+        env = CLFEnv(make_system(system), 2, integrator=IntegratorConfig(**config), dtype=dtype)
+    assert env.integrator.backend == backend
+    lines = [r for r in caplog.records if r.name == "safe_rl.integration.integrator"]
+    assert len(lines) == 1 and backend in lines[0].getMessage()
+    assert (lines[0].levelno == logging.WARNING) == warns

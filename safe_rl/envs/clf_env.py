@@ -84,25 +84,12 @@ class CLFEnv(EnvBase):
         self._make_specs()
 
     def _build_integrator(self, system: ControlAffineSystem) -> Integrator:
-        return Integrator(system.closed_loop_prepared, system.goal_event, self.dt, self._integrator_config,
-                          prepare=system.prepare_param, rhs_columns=system.closed_loop_columns,
-                          event_columns=system.goal_event_columns, native=self._native_system(system))
-
-    def _native_system(self, system: ControlAffineSystem):
-        """The system's C closed loop if ``integrator.native`` asks for it and it can run here."""
         cfg = self._integrator_config
-        if cfg is None or not cfg.native:
-            return None
-        native = system.native_system()
-        why = None
-        if native is None:
-            why = f"{type(system).__name__} has no native closed loop"
-        elif self.device.type != "cpu" or self.dtype != torch.float64:
-            why = f"the native kernel runs on the CPU in float64, not {self.device.type}/{self.dtype}"
-        if why is not None:
-            log.warning("integrator.native: %s; using the torch RK4", why)
-            return None
-        return native
+        native = system.native_system() if cfg is not None and cfg.native else None
+        return Integrator(system.closed_loop_prepared, system.goal_event, self.dt, cfg,
+                          prepare=system.prepare_param, rhs_columns=system.closed_loop_columns,
+                          event_columns=system.goal_event_columns, native=native, device=self.device,
+                          dtype=self.dtype)
 
     def replace_feedback(self, system: ControlAffineSystem) -> None:
         """Integrate ``system``'s closed loop from now on (same states, action range and interval).

@@ -66,8 +66,19 @@ class IntegratorConfig:
             raise ValueError(f"substeps ({self.substeps}) must be a positive multiple of chunk ({self.chunk})")
 
 
+def _describe(c: IntegratorConfig) -> str:
+    if c.method == "rk4":
+        return f"rk4 ({c.substeps} substeps{', compile' if c.compile else ''}{', native' if c.native else ''})"
+    return f"dopri5 (rtol {c.rtol:g}, atol {c.atol:g}{', compile' if c.compile else ''})"
+
+
 class Integrator:
     """Integrates ``ẋ = rhs(x, w)`` over ``duration`` for every lane, locating goal entries.
+
+    The backend is chosen once, here, from the config and what can run (:attr:`backend`, stated
+    in one log line; a native RK4 that cannot run falls back to the torch RK4 with a warning
+    saying why): ``native-rk4`` (the system's C closed loop, one C loop per interval, CPU
+    float64), else the torch ``rk4`` or ``dopri5``, compiled or eager as configured.
 
     Examples:
         >>> import torch
@@ -83,7 +94,8 @@ class Integrator:
     def __init__(self, rhs: Callable, event: Callable | None, duration: float,
                  config: IntegratorConfig | None = None, prepare: Callable | None = None, *,
                  rhs_columns: Callable | None = None, event_columns: Callable | None = None,
-                 native: NativeSystem | None = None) -> None:
+                 native: NativeSystem | None = None, device: torch.device | str = "cpu",
+                 dtype: torch.dtype = torch.float64) -> None:
         self.config = config or IntegratorConfig()
         self.config.validate()
         if not duration > 0:
@@ -103,12 +115,29 @@ class Integrator:
         else:
             step = functools.partial(dopri5_attempt, rhs, event, c.rtol, c.atol)
         self._step = torch.compile(step, dynamic=False, options=COMPILE_OPTIONS) if c.compile else step
-        self.native = None  # the C kernel, when config.native and the caller passed a NativeSystem
-        if c.native and c.method == "rk4" and native is not None:
-            try:
-                self.native = NativeRK4(native, self.duration, c.substeps)
-            except NativeUnavailable as err:
-                log.warning("native RK4 unavailable, using the torch path: %s", err)
+        self.native, fallback = self._native_kernel(native, device, dtype)
+        #: what runs, decided once here: ``native-rk4``, ``compiled-rk4``, ``eager-rk4``,
+        #: ``compiled-dopri5`` or ``eager-dopri5``
+        self.backend = "native-rk4" if self.native is not None else f"{'compiled' if c.compile else 'eager'}-{c.method}"
+        if fallback:
+            log.warning("integrator: %s asks for the native RK4, but %s; running %s", _describe(c), fallback,
+                        self.backend)
+        else:
+            log.info("integrator: %s runs as %s", _describe(c), self.backend)
+
+    def _native_kernel(self, native: NativeSystem | None, device, dtype) -> tuple[NativeRK4 | None, str | None]:
+        """The C kernel if the config asks for it and it can run here, else why not (``None``: not asked)."""
+        c = self.config
+        if not c.native or c.method != "rk4":
+            return None, None  # (``native`` is an option of rk4; dopri5 runs as torch)
+        if native is None:
+            return None, "the system has no native closed loop"
+        if torch.device(device).type != "cpu" or dtype != torch.float64:
+            return None, f"the native kernel runs on the CPU in float64, not {torch.device(device).type}/{dtype}"
+        try:
+            return NativeRK4(native, self.duration, c.substeps), None
+        except NativeUnavailable as err:
+            return None, f"it is unavailable ({err})"
 
     def __call__(self, x: torch.Tensor, w: torch.Tensor, h0: torch.Tensor | None = None) -> IntervalResult:
         """Integrate one interval from ``x`` (``(N, n)``) with ``w`` (``(N, p)``) held.
