@@ -20,13 +20,15 @@ from safe_rl.integration.integrator import IntegratorConfig
 
 SYSTEMS = ["pendulum", "double_integrator", "cart_pole"]
 ADVERSARIES = ["nan", "inf", "huge", "subnormal", "alternating", "uniform"]
-#: (system, mode, start) where rises were measured: the cart-pole filter's projection onto the
-#: boundary L̇ = −α·L is a discontinuous feedback, and the integration error along it raises L by
-#: up to 1e-2 per step at 40 RK4 substeps (1e-3 at 400).
-KNOWN_UNSAFE = {("cart_pole", "torque", "start"), ("cart_pole", "torque", "level_set"),
-                ("cart_pole", "parameter", "level_set")}
-#: (the last: from states of the cart-pole's level set away from the start, its damping-gain family
-#: let L rise in 1 of 384 lane-steps here and 33 of 46 080 at the larger budget; none from the start)
+#: (system, mode, start) where rises were measured. Both are the cart-pole from states of its
+#: start's level set away from the start (from the start itself: none, either mode):
+#: - parameter mode: its damping-gain family let L rise in 1 of 384 lane-steps here and 33 of
+#:   46 080 at the larger budget;
+#: - filtered torque mode: 18 of 46 080 at the larger budget. Replayed by a tight scipy solve,
+#:   every one of them crosses states where no force within ±20 N keeps L̇ ≤ 0 (the filter is
+#:   infeasible inside the interval, although feasible at its start, where ``filter_infeasible``
+#:   is evaluated): the force bound, not the filter, fails there.
+KNOWN_UNSAFE = {("cart_pole", "parameter", "level_set"), ("cart_pole", "torque", "level_set")}
 
 
 def _actions(adversary: str, lanes: int, step: int, low: float, high: float, gen: torch.Generator):
@@ -60,6 +62,8 @@ def _level_set_states(env, lanes: int, gen: torch.Generator) -> torch.Tensor:
 def _run(system: str, mode: str, start: str, adversary: str, lanes: int, steps: int) -> tuple[int, int, int]:
     """(violations, infeasible steps, lane-steps)."""
     integrator = IntegratorConfig(method="rk4", substeps=40, chunk=40, native=system == "pendulum")
+    if (system, mode) == ("cart_pole", "torque"):  # the env's default: the blended filter is C¹, dopri5 resolves it
+        integrator = IntegratorConfig()
     kwargs = {"action": "torque", "safety_filter": 0.0} if mode == "torque" else {}
     env = safe_rl.make_env(system, num_envs=lanes, integrator=integrator, **kwargs)
     base = env.base_env.system

@@ -143,3 +143,61 @@ def test_inside_the_goal_region_the_clf_may_rise_toward_zero_only():
     assert CLFFilteredTorque(p, 0.0, inside_rate=0.1).controller(x, brake).item() == pytest.approx(-0.05)
     with pytest.raises(ValueError, match="inside_rate"):
         CLFFilteredTorque(p, 0.0, inside_rate=0.0)
+
+
+def _cart_pole_level_set(n: int, seed: int = 0):
+    from safe_rl.systems import CartPole
+
+    cp = CartPole()
+    gen = torch.Generator().manual_seed(seed)
+    low = torch.tensor([lo for lo, _ in cp.feature_box], dtype=torch.float64)
+    high = torch.tensor([hi for _, hi in cp.feature_box], dtype=torch.float64)
+    x = low + (high - low) * torch.rand(8 * n, 4, dtype=torch.float64, generator=gen)
+    return cp, x[cp.lyapunov(x) <= cp.lyapunov(cp.start_state(1))][:n]
+
+
+def test_the_blended_filter_is_admissible_wherever_the_interval_is_not_empty():
+    """L̇ ≤ 0 at every sampled state of the cart-pole's level set, for any nominal force (the proof, sampled)."""
+    cp, x = _cart_pole_level_set(4000)
+    flt = CLFFilteredTorque(cp, alpha=0.0, band=cp.filter_band)
+    gen = torch.Generator().manual_seed(1)
+    for nominal in (torch.full((len(x), 1), 20.0), torch.full((len(x), 1), -20.0),
+                    (torch.rand(len(x), 1, generator=gen) * 80 - 40)):
+        info = flt.intervention(x, nominal.to(torch.float64))
+        lf, lg = cp.lie_derivatives(x)
+        rate = lf.unsqueeze(-1) + lg * info["applied"]
+        ok = info["feasible"]
+        assert ok.float().mean() > 0.9
+        assert (rate[ok] <= 1e-12).all()
+        assert (info["applied"].abs() <= cp.params.force_max + 1e-12).all()
+
+
+def test_the_blended_filter_is_continuous_where_the_cart_turns():
+    """Across ẋ = 0 (L_g L changes sign) the exact projection jumps; the blended filter does not."""
+    from safe_rl.systems import CartPole
+
+    cp = CartPole()
+    # (not through ẋ = 0 itself, where L_g L = 0 and the nominal force is applied: L̇ = 0 there whatever it is)
+    v = torch.linspace(-1e-3, 1e-3, 200, dtype=torch.float64)
+    x = torch.stack([torch.full_like(v, 0.1), v, torch.full_like(v, 1.0), torch.full_like(v, 0.5)], -1)
+    nominal = torch.full((len(v), 1), 15.0, dtype=torch.float64)
+    exact = CLFFilteredTorque(cp, band=0.0).controller(x, nominal).squeeze(-1)
+    blended = CLFFilteredTorque(cp, band=cp.filter_band).controller(x, nominal).squeeze(-1)
+    assert exact.diff().abs().max() > 1.0  # the jump
+    assert blended.diff().abs().max() < 0.05
+
+
+def test_filtered_cart_pole_under_random_forces_keeps_the_clf_with_dopri5():
+    """The measurement the docs quote: uniform random forces, 32 lanes x 60 steps, the env's dopri5."""
+    env = make_env("cart_pole", num_envs=32, action="torque", safety_filter=0.0)
+    gen = torch.Generator().manual_seed(0)
+    td = env.reset()
+    lo, hi = env.base_env.system.param_low, env.base_env.system.param_high
+    violations = 0
+    for _ in range(60):
+        td["action"] = lo + (hi - lo) * torch.rand(32, 1, dtype=torch.float64, generator=gen)
+        td, root = env.step_and_maybe_reset(td)
+        violations += int(td["next", "lyapunov_violation"].sum())
+        td = root
+    totals = [t for t in env.transform if hasattr(t, "totals")][0].totals
+    assert violations == 0 and totals["infeasible"] == 0 and totals["interventions"] > 1000

@@ -42,6 +42,9 @@ class ControlAffineSystem(ABC):
     param_unit: float = 1.0
     #: per state coordinate, the ``(low, high)`` box a function approximator should cover
     feature_box: tuple[tuple[float, float], ...] = ()
+    #: the CLF safety filter's blending band (in units of ``L̇``; 0: the exact projection), see
+    #: :class:`~safe_rl.systems.torque_filter.CLFFilteredTorque`
+    filter_band: float = 0.0
 
     @property
     def state_dim(self) -> int:

@@ -113,6 +113,11 @@ class CartPole(ControlAffineSystem):
     control_dim = 1
     periods = (None, None, 2 * math.pi, None)
     param_unit = 1.0
+    #: ``L_g L = ẋ·b`` changes sign whenever the cart turns, and the exact projection of a raw
+    #: force onto ``L̇ ≤ 0`` jumps there; the blended filter is continuous (measured: with the exact
+    #: projection L rose in 737 of 1920 random-force lane-steps at RK4 × 40 and dopri5 stalled;
+    #: with this band, 0 rises under dopri5, largest rise 1.4e-7)
+    filter_band = 1.0
 
     def __init__(self, params: CartPoleParams | None = None, **overrides: float) -> None:
         self.params = p = resolve_params(params, CartPoleParams, overrides)

@@ -107,6 +107,21 @@ class CLFFilteredTorque(RawTorque):
             condition, the same rule the audit of :class:`~safe_rl.transforms.LyapunovConstraint`
             applies). The pendulum needs it: its ``L`` is negative above the upright energy, and
             ``L̇ ≤ 0`` there would forbid ever braking.
+        band: ``ε ≥ 0``, in units of ``L̇``. With ``ε = 0`` the torque is the exact projection
+            ``clip(w, lo, hi)``, which jumps wherever ``L_g L`` changes sign with the boundary
+            active on one side only (the cart-pole: ``L_g L = ẋ·b`` whenever the cart turns). With
+            ``ε > 0`` the torque is blended from the boundary torque ``u_b = −(L_f L + r·L)/L_g L``
+            toward the nominal ``w_c = clip(w)`` by the C¹ gate ``k = smoothstep(−e/ε)``, with
+            ``e = L_f L + r·L + L_g L·w_c`` the nominal torque's excess over the required rate
+            ``r``: ``u = clip(u_b + k·(w_c − u_b), lo, hi)``. *Admissible:* ``L_f L + r·L + L_g L·
+            (u_b + k·(w_c − u_b)) = k·e``, which is ``0`` where ``e > 0`` (``k = 0``) and ``≤ 0``
+            where ``e ≤ 0``; clipping an admissible torque into ``[lo, hi]`` keeps it admissible
+            wherever the interval is non-empty. *Continuous* wherever ``L_g L ≠ 0``, and where
+            ``L_f L + r·L`` and ``L_g L`` vanish together at a finite ratio (the cart-pole at
+            ``ẋ = 0`` with ``α = 0``: ``u_b = −a/b``, ``e → 0``, ``u → u_b``). The price: within
+            ``ε`` of the boundary the filter acts although the nominal torque was admissible.
+            :class:`~safe_rl.transforms.CLFSafetyFilter` passes the system's ``filter_band``
+            unless told otherwise.
 
     Examples:
         >>> import torch
@@ -118,8 +133,12 @@ class CLFFilteredTorque(RawTorque):
         -0.216506
     """
 
-    def __init__(self, system: ControlAffineSystem, alpha: float = 0.0, inside_rate: float = 1.0) -> None:
+    def __init__(self, system: ControlAffineSystem, alpha: float = 0.0, inside_rate: float = 1.0,
+                 band: float = 0.0) -> None:
         super().__init__(system)
+        if not band >= 0:
+            raise ValueError(f"band must be >= 0, got {band!r}")
+        self.band = float(band)
         if not alpha >= 0:
             raise ValueError(f"alpha must be >= 0, got {alpha!r}")
         if not inside_rate > 0:
@@ -132,7 +151,18 @@ class CLFFilteredTorque(RawTorque):
         lf, lg = self.system.lie_derivatives(x)
         lyap = self.system.lyapunov(x).unsqueeze(-1)
         rate = torch.where(lyap > 0, self.alpha, self.inside_rate)
-        lo, hi, feasible = admissible_interval(lf.unsqueeze(-1), lg, lyap, rate, self._low, self._high)
+        lf = lf.unsqueeze(-1)
+        lo, hi, feasible = admissible_interval(lf, lg, lyap, rate, self._low, self._high)
+        if self.band > 0:
+            # within ``band`` of the boundary, blend continuously from the boundary torque u_b toward
+            # the nominal one: keeps the feedback continuous where L_g L changes sign
+            wc = w.clamp(self._low, self._high)
+            excess = lf + rate * lyap + lg * wc  # L̇ + rate·L of the nominal torque
+            safe_lg = torch.where(lg == 0, torch.ones_like(lg), lg)
+            u_b = -(lf + rate * lyap) / safe_lg
+            keep = (-excess / self.band).clamp(0.0, 1.0)
+            keep = keep * keep * (3.0 - 2.0 * keep)  # smoothstep: a C1 gate
+            w = torch.where(lg == 0, wc, u_b + keep * (wc - u_b))
         return torch.minimum(torch.maximum(w, lo), hi), feasible
 
     def controller(self, x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:

@@ -39,6 +39,8 @@ class CLFSafetyFilter(Transform):
             the pendulum's CLF cannot fall at rest, so it needs ``0``).
         inside_rate: ``β`` of ``L̇ ≤ −β·L`` inside the goal region ``L ≤ 0``, where ``L`` may rise
             toward 0 but not past it (see :class:`~safe_rl.systems.torque_filter.CLFFilteredTorque`).
+        band: the blending band of the filter (see :class:`~safe_rl.systems.torque_filter.CLFFilteredTorque`);
+            ``None``: the system's ``filter_band`` (1.0 for the cart-pole, 0 for the others).
         action_key: the torque entry.
         observation_key: the state entry.
 
@@ -55,8 +57,8 @@ class CLFSafetyFilter(Transform):
         -0.2165
     """
 
-    def __init__(self, alpha: float = 0.0, *, inside_rate: float = 1.0, action_key: NestedKey = "action",
-                 observation_key: NestedKey = "observation") -> None:
+    def __init__(self, alpha: float = 0.0, *, inside_rate: float = 1.0, band: float | None = None,
+                 action_key: NestedKey = "action", observation_key: NestedKey = "observation") -> None:
         if not alpha >= 0:
             raise ValueError(f"alpha must be >= 0, got {alpha!r}")
         if not inside_rate > 0:
@@ -64,6 +66,7 @@ class CLFSafetyFilter(Transform):
         super().__init__(in_keys=[], out_keys=[])
         self.alpha = float(alpha)
         self.inside_rate = float(inside_rate)
+        self.band = band
         self.action_key = action_key
         self.observation_key = observation_key
         self._filter: CLFFilteredTorque | None = None
@@ -80,7 +83,8 @@ class CLFSafetyFilter(Transform):
             raise TypeError("CLFSafetyFilter needs a CLFEnv whose action is the raw torque, e.g. "
                             "safe_rl.make_env(system, action='torque', safety_filter=alpha); got "
                             f"{type(base).__name__} with {type(system).__name__}")
-        self._filter = CLFFilteredTorque(system.system, self.alpha, self.inside_rate)
+        band = getattr(system.system, "filter_band", 0.0) if self.band is None else self.band
+        self._filter = CLFFilteredTorque(system.system, self.alpha, self.inside_rate, band)
         base.replace_feedback(self._filter)
         return self._filter
 
