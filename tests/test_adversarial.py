@@ -114,25 +114,26 @@ def test_no_lyapunov_rise_under_any_adversary_long(system, mode, start):
     assert violations == 0 and infeasible == 0
 
 
-#: lanes and steps per adversary of the long check: 6 adversaries x 9 cases x 2048 x 48 = 5.3 M lane-steps
-LONG_LANES, LONG_STEPS = 2048, 48
+#: lanes and steps per adversary of the long check: 6 adversaries x the 10 cases the claim covers
+#: x 2048 lanes x 42 steps = 5.2 M lane-steps
+LONG_LANES, LONG_STEPS = 2048, 42
 
 
 @pytest.mark.long
 def test_five_million_adversarial_lane_steps_without_a_rise():
     """Every system x mode x start the claim covers, every adversary: ≥ 5 million lane-steps, 0 rises.
 
-    The combinations of ``KNOWN_UNSAFE`` are counted and printed, not asserted (``-s`` shows them).
+    The combinations of ``KNOWN_UNSAFE`` are left out (the quick check runs them as strict xfails).
     """
     lane_steps = 0
     for system in SYSTEMS:
         for mode in ("parameter", "torque"):
             for start in ("start", "level_set"):
+                if (system, mode, start) in KNOWN_UNSAFE:
+                    continue
                 totals = [_run(system, mode, start, a, lanes=LONG_LANES, steps=LONG_STEPS) for a in ADVERSARIES]
                 violations, infeasible, steps = (sum(t[i] for t in totals) for i in range(3))
                 print(f"{system} {mode} {start}: {violations} violations, {infeasible} infeasible in {steps} lane-steps")
-                if (system, mode, start) in KNOWN_UNSAFE:
-                    continue
                 lane_steps += steps
                 assert violations == 0 and infeasible == 0, (system, mode, start)
     assert lane_steps >= 5_000_000
