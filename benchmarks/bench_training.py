@@ -3,8 +3,9 @@
 Ours: ``safe_rl.training.train`` (batched env + LyapunovConstraint transform + RBF networks +
 CACLA loss module's update) on ``--runs`` lanes. Reference, written for this comparison: one run
 at a time in a Python loop, ``scipy.integrate.solve_ivp`` (RK45) per 0.25 s interval on the same
-feedback law, and a numpy RBF CACLA update. Both are measured in the same process; the ratio is
-printed.
+feedback law, and a numpy RBF CACLA update. With the ``bench`` extra installed, also the
+hand-written numba loop of ``benchmarks/numba_cacla.py`` (one run, RK4 × 40, the same features
+and updates, compiled). All are measured in the same process; the ratios are printed.
 
     python benchmarks/bench_training.py [--runs 20] [--trials 30] [--ref-steps 300] [--compare-compiled]
 """
@@ -24,6 +25,7 @@ import torch
 from safe_rl.training import ExperimentConfig, train
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 import reference  # noqa: E402  (the scipy oracle the tests hold the package to)
 
 
@@ -94,6 +96,12 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     ref = reference_cacla(args.ref_steps)
+    try:
+        import numba_cacla
+    except ImportError:  # the bench extra is not installed
+        numba_rate = numba_first = None
+    else:
+        numba_rate, numba_first = numba_cacla.lane_steps_per_second()
     rate, seconds = ours(args.runs, args.trials, args.integrator)
     plain_rate, plain_seconds = ours(args.runs, args.trials, args.integrator, fast=False)
     print(f"reference (1 lane, scipy solve_ivp per interval, numpy RBF): {ref:10.1f} lane-steps/s")
@@ -105,6 +113,11 @@ def main() -> None:
         comp_rate, comp_seconds = ours(args.runs, args.trials, "compiled")
         print(f"  same, torch.compile'd RK4 chunks instead: {comp_rate:10.1f} lane-steps/s  ({comp_seconds:.1f} s); "
               f"{args.integrator} {rate / comp_rate:.2f}x")
+    if numba_rate is not None:
+        print(f"numba one-lane loop (benchmarks/numba_cacla.py): {numba_rate:10.1f} lane-steps/s  "
+              f"(first call {numba_first:.1f} s); safe_rl at {args.runs} lanes is {rate / numba_rate:.2f}x it per core")
+    else:
+        print("numba one-lane loop: not measured (pip install -e .[bench])")
     print(f"ratio: {rate / ref:.1f}x the reference; fast path {rate / plain_rate:.2f}x the plain path")
 
 
