@@ -235,3 +235,14 @@ def test_paper_fit_ranks_points_by_squared_relative_error():
     assert fits[2]["means"] == {"a": 25.0, "b": 30.0} and fits[2]["max_abs"] == pytest.approx(1.5)
     assert fits[1]["overrides"] == {} and fits[0]["overrides"] == {"x": 1}
     assert paper_fit([row("a", 0, 1.0, None)], {}, 1) == []
+
+
+def test_trial_metrics_keep_what_the_progress_line_shows():
+    from safe_rl.reproduction.engine import TrialMetrics
+
+    m = TrialMetrics(window=2)
+    for trial, (end, viol, corr) in enumerate([(30.0, 0, 5), (float("nan"), 1, 0), (20.0, 0, 2), (10.0, 0, 1)]):
+        for field, value in (("end_time", end), ("violations", viol), ("corrections", corr), ("ret", -3.0)):
+            m.log_scalar(f"run0/{field}", value, step=trial + 1)
+    assert m.as_dict() == {"end_time": 15.0, "violations": 1, "corrections": 8}  # the last two finite end-times
+    assert TrialMetrics().as_dict()["end_time"] is None

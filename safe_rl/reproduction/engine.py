@@ -10,12 +10,15 @@ only for mid-run resumes, not for the results).
 Ray runs locally by default (``ray.init`` with this machine's cores: nothing to start by hand);
 ``address`` joins a running cluster (``"auto"`` or ``"ray://host:10001"``). If the driver is
 killed, Ray ends its tasks with it, so a ``--resume`` never races an orphaned worker on the same
-checkpoint. Progress reaches the driver through a small Ray actor that every task updates.
+checkpoint. Progress and per-trial metrics (the recent end-time, violations and corrections of
+each group, as a TorchRL-style logger inside the task sees them) reach the driver through a small
+Ray actor that every task updates; the driver shows them on the progress bars.
 """
 
 from __future__ import annotations
 
 import logging
+import math
 import os
 import sys
 import time
@@ -77,25 +80,50 @@ def _progress_actor():
         """``name → (done, total)`` trials of every running group."""
 
         def __init__(self) -> None:
-            self.state: dict[str, tuple[int, int]] = {}
+            self.state: dict[str, tuple[int, int, dict]] = {}
 
-        def update(self, name: str, done: int, total: int) -> None:
-            self.state[name] = (done, total)
+        def update(self, name: str, done: int, total: int, metrics: dict) -> None:
+            self.state[name] = (done, total, metrics)
 
-        def snapshot(self) -> dict[str, tuple[int, int]]:
+        def snapshot(self) -> dict[str, tuple[int, int, dict]]:
             return dict(self.state)
 
     return Progress.remote()
 
 
+class TrialMetrics:
+    """A logger for :func:`~safe_rl.training.train_lanes` (``log_scalar`` as TorchRL's loggers have
+    it) that keeps what a progress line shows: the mean end-time of the last finished trials, and
+    the violations and corrections summed over every finished trial."""
+
+    def __init__(self, window: int = 40) -> None:
+        self.window = window
+        self.recent: list[float] = []
+        self.violations = 0
+        self.corrections = 0
+
+    def log_scalar(self, name: str, value: float, step: int | None = None) -> None:
+        field = name.rsplit("/", 1)[-1]
+        if field == "end_time" and math.isfinite(value):
+            self.recent = (self.recent + [value])[-self.window:]
+        elif field == "violations":
+            self.violations += int(value)
+        elif field == "corrections":
+            self.corrections += int(value)
+
+    def as_dict(self) -> dict:
+        end = sum(self.recent) / len(self.recent) if self.recent else None
+        return {"end_time": end, "violations": self.violations, "corrections": self.corrections}
+
+
 def train_group(group: Sequence[ExperimentConfig], checkpoint: Path, *, resume: bool, device: str,
-                progress: Callable[[int, int], None] | bool = False) -> list[MemberResult]:
+                progress: Callable[[int, int], None] | bool = False, logger=None) -> list[MemberResult]:
     """Train one group in this process (what a task runs); resumes from ``checkpoint`` if asked."""
     from safe_rl.training.loop import train_lanes
 
     checkpoint.parent.mkdir(parents=True, exist_ok=True)
     results = train_lanes(list(group), device=device, checkpoint=checkpoint,
-                          resume=resume and checkpoint.is_file(), progress=progress)
+                          resume=resume and checkpoint.is_file(), progress=progress, logger=logger)
     return [MemberResult(r.config, r.records, r.seconds, r.env_steps, r.lane_steps, group_name(group))
             for r in results]
 
@@ -116,16 +144,17 @@ def _task(group, checkpoint: str, resume: bool, device: str, progress, driver_pa
     name = group_name(group)
     total = merged_config(group).runs * merged_config(group).trials
     last = [0.0]
+    metrics = TrialMetrics() if progress is not None else None
 
     def report(done: int, total_: int) -> None:
         now = time.monotonic()
         if progress is not None and (now - last[0] >= PROGRESS_SECONDS or done == total_):
             last[0] = now
-            progress.update.remote(name, done, total_)
+            progress.update.remote(name, done, total_, metrics.as_dict())
 
     if progress is not None:
-        progress.update.remote(name, 0, total)
-    return train_group(group, Path(checkpoint), resume=resume, device=device, progress=report)
+        progress.update.remote(name, 0, total, metrics.as_dict())
+    return train_group(group, Path(checkpoint), resume=resume, device=device, progress=report, logger=metrics)
 
 
 def run_groups(groups: Sequence[Sequence[ExperimentConfig]], checkpoints: Sequence[Path], *,
@@ -189,14 +218,17 @@ class _Bars:
     def __init__(self) -> None:
         self.bars: dict[str, object] = {}
 
-    def show(self, state: dict[str, tuple[int, int]]) -> None:
+    def show(self, state: dict[str, tuple[int, int, dict]]) -> None:
         from tqdm import tqdm
 
-        for name, (done, total) in state.items():
+        for name, (done, total, metrics) in state.items():
             if name not in self.bars:
                 self.bars[name] = tqdm(total=total, desc=f"{name:>7}", unit="trial", position=len(self.bars),
                                        dynamic_ncols=True, smoothing=0.05, leave=True)
             bar = self.bars[name]
+            if metrics.get("end_time") is not None:
+                bar.set_postfix_str(f"end {metrics['end_time']:.2f} s, violations {metrics['violations']}, "
+                                    f"corrections {metrics['corrections']}", refresh=False)
             bar.update(done - bar.n)
 
     def close(self) -> None:
