@@ -246,3 +246,14 @@ def test_trial_metrics_keep_what_the_progress_line_shows():
             m.log_scalar(f"run0/{field}", value, step=trial + 1)
     assert m.as_dict() == {"end_time": 15.0, "violations": 1, "corrections": 8}  # the last two finite end-times
     assert TrialMetrics().as_dict()["end_time"] is None
+
+
+@pytest.mark.parametrize("address,word", [("127.0.0.1:1", "no Ray cluster answers"), ("nonsense", "expected auto")])
+def test_a_bad_address_is_one_line_and_writes_nothing(tmp_path, capsys, address, word):
+    path = _sweep(tmp_path, TINY)
+    out = tmp_path / "out"
+    for cmd in (["sweep", str(path), "--out", str(out)], ["reproduce", "--quick", "--out", str(out)]):
+        assert main([*cmd, "--address", address, "--no-progress"]) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and word in err and address in err
+        assert not out.exists()

@@ -55,6 +55,8 @@ def connect(address: str | None = None, cpus: int | None = None) -> dict:
     """
     import ray
 
+    if address:
+        _check_reachable(address)
     if not ray.is_initialized():
         kwargs = {"include_dashboard": False, "logging_level": logging.WARNING, "log_to_driver": True}
         if address:
@@ -70,6 +72,23 @@ def connect(address: str | None = None, cpus: int | None = None) -> dict:
             # a small object store: results are a few MB of records
             ray.init(num_cpus=cores, object_store_memory=100 * 1024**2, **kwargs)
     return ray.cluster_resources()
+
+
+def _check_reachable(address: str, seconds: float = 5.0) -> None:
+    """A one-line error for a ``host:port`` (or ``ray://host:port``) nothing answers at, instead of
+    Ray's minutes of retries. ``auto`` is left to Ray (it finds a cluster started on this machine)."""
+    import socket
+
+    target = address.removeprefix("ray://")
+    host, sep, port = target.rpartition(":")
+    if not sep or not port.isdigit():
+        if address != "auto":
+            raise ValueError(f"--address {address}: expected auto, HOST:PORT or ray://HOST:PORT")
+        return
+    try:
+        socket.create_connection((host, int(port)), timeout=seconds).close()
+    except OSError as err:
+        raise ValueError(f"--address {address}: no Ray cluster answers there ({err.strerror or err})") from None
 
 
 def _progress_actor():

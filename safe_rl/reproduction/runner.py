@@ -8,7 +8,7 @@ import time
 from pathlib import Path
 from typing import Callable
 
-from safe_rl.reproduction.engine import MemberResult, run_groups
+from safe_rl.reproduction.engine import MemberResult, connect, run_groups
 from safe_rl.reproduction.schedule import group_cost, plan
 from safe_rl.training.config import ExperimentConfig
 from safe_rl.training.lane_groups import group_name
@@ -63,9 +63,10 @@ def run_suite(configs: list[ExperimentConfig], out_dir: str | Path, *, resume: b
     once in this process as soon as a core is idle (see :func:`~safe_rl.reproduction.engine.run_groups`).
     """
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
     if address is None:
         workers = workers or max(1, os.cpu_count() or 1)
+    connect(address, workers)  # a bad --address fails before anything is written
+    out_dir.mkdir(parents=True, exist_ok=True)
     schedule = plan(configs, workers or len(configs), share_lanes=share_lanes)
     groups = sorted((g for w in schedule for g in w), key=group_cost, reverse=True)
     log.info("groups: %s", ", ".join(group_name(g) for g in groups))

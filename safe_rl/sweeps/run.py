@@ -23,7 +23,7 @@ import logging
 import os
 from pathlib import Path
 
-from safe_rl.reproduction.engine import MemberResult, run_groups
+from safe_rl.reproduction.engine import MemberResult, connect, run_groups
 from safe_rl.reproduction.runner import experiment_paths, write_records
 from safe_rl.reproduction.schedule import group_cost, plan
 from safe_rl.sweeps.report import paper_fit, point_row, write_effects, write_paper_fit, write_summary
@@ -98,12 +98,14 @@ def run_sweep(path: str | Path, out_dir: str | Path, *, resume: bool = False, ad
     if not str(out_dir).strip():
         raise ValueError("--out must name a folder, got ''")
     _check_out(out_dir, sweep, resume)
+    for p in sweep.points:  # every point's folder inside --out, before anything is written
+        experiment_paths(out_dir, p.name)
+    cpus = workers or (None if address else max(1, os.cpu_count() or 1))
+    connect(address, workers if address else cpus)  # a bad --address fails before anything is written
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
     except OSError as err:
         raise ValueError(f"--out {out_dir}: cannot create it ({err.strerror})") from None
-    for p in sweep.points:  # every point's folder inside --out, before anything is written
-        experiment_paths(out_dir, p.name)
     if not (out_dir / MANIFEST).exists():
         _write_json(out_dir / MANIFEST, _manifest(sweep))
     by_name = {p.name: p for p in sweep.points}
@@ -118,7 +120,6 @@ def run_sweep(path: str | Path, out_dir: str | Path, *, resume: bool = False, ad
                                                                 sweep.swept))
 
     if todo:
-        cpus = workers or (None if address else max(1, os.cpu_count() or 1))
         schedule = plan([p.config for p in todo], cpus or len(todo))
         groups = sorted((g for w in schedule for g in w), key=group_cost, reverse=True)
         checkpoints = [experiment_paths(out_dir, group_name(g))[1] for g in groups]
