@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from safe_rl.integration.integrator import IntegratorConfig
 from safe_rl.training import ExperimentConfig, train
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
@@ -72,13 +73,17 @@ def ours(runs: int, trials: int, integrator: str, algorithm: str = "cacla", fast
     """``(lane-steps/s, seconds)`` of the real training loop, after a warm-up (compilation).
 
     ``integrator``: ``native`` (the C interval, the shipped configs' choice), ``compiled``
-    (torch RK4 chunks under ``torch.compile``) or ``eager``. ``fast=False`` runs the plain path
+    (torch RK4 chunks under ``torch.compile``), ``eager``, or ``dopri5-matlab`` (the adaptive
+    Dormand-Prince at MATLAB's ode45 defaults). ``fast=False`` runs the plain path
     (every action through the policy modules, the loss computing its own features, TorchRL's
     ``env.step``): the same records, bitwise.
     """
     cfg = ExperimentConfig(name="bench", algorithm=algorithm, runs=runs, trials=trials, seed=0, checkpoint_every=10**6)
-    cfg.integrator = dataclasses.replace(cfg.integrator, method="rk4", substeps=40, chunk=10,
-                                         compile=integrator == "compiled", native=integrator == "native")
+    if integrator == "dopri5-matlab":  # MATLAB's ode45 defaults, the adaptive torch Dormand-Prince
+        cfg.integrator = IntegratorConfig(method="dopri5", rtol=1e-3, atol=1e-6)
+    else:
+        cfg.integrator = dataclasses.replace(cfg.integrator, method="rk4", substeps=40, chunk=10,
+                                             compile=integrator == "compiled", native=integrator == "native")
     train(dataclasses.replace(cfg, trials=2), progress=False, fast=fast)  # warm-up / compile
     result = train(cfg, progress=False, fast=fast)
     return result.lane_steps / result.seconds, result.seconds
@@ -90,7 +95,8 @@ def main() -> None:
     parser.add_argument("--trials", type=int, default=30)
     parser.add_argument("--ref-steps", type=int, default=300)
     parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--integrator", choices=("native", "compiled", "eager"), default="native")
+    parser.add_argument("--integrator", choices=("native", "compiled", "eager", "dopri5-matlab"), default="native",
+                        help="native: the C RK4 interval; compiled/eager: torch RK4; dopri5-matlab: rtol 1e-3, atol 1e-6")
     parser.add_argument("--compare-compiled", action="store_true",
                         help="also time the torch.compile'd RK4 chunks (a cold compile takes minutes)")
     args = parser.parse_args()
