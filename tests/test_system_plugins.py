@@ -37,6 +37,11 @@ def test_module_class_name_trains_evaluates_and_bounds(plugin, tmp_path, capsys)
                  "--quiet", "--json"]) == 0
     rows = {r["key"]: r for r in json.loads(capsys.readouterr().out)["rows"]}
     assert rows["safe_family"]["end_time"] <= rows["best_constant"]["end_time"]
+    sweep = tmp_path / "sweep.yaml"  # on Ray: the workers import the plug-in from the driver's path
+    sweep.write_text("base: exp.yaml\nvary: {gamma: [0.5]}\n")
+    assert main(["sweep", str(sweep), "--out", str(tmp_path / "sweep"), "--no-progress", "--json"]) == 0
+    rows = json.loads(capsys.readouterr().out)
+    assert [r["values"]["gamma"] for r in rows] == [0.9, 0.5] and all(r["violations"] == 0 for r in rows)
 
 
 def test_entry_point_systems_are_found(plugin, tmp_path, monkeypatch):

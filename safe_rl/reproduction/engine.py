@@ -148,17 +148,27 @@ def train_group(group: Sequence[ExperimentConfig], checkpoint: Path, *, resume: 
 
 
 def _task(group, checkpoint: str, resume: bool, device: str, progress, driver_path: list[str],
-          systems: dict) -> list[MemberResult]:
-    """The body of a Ray task: the driver's import path and plug-in systems, one thread, train."""
+          systems: dict[str, bytes]) -> list[MemberResult]:
+    """The body of a Ray task: the driver's import path and plug-in systems, one thread, train.
+
+    ``systems`` holds the driver's registered factories, pickled: they are unpickled only once
+    the driver's import path is in place (a factory from a module beside the driver's script
+    imports then); one that still cannot be is left to :func:`~safe_rl.systems.registry.resolve_system`.
+    """
     import torch
+    from ray import cloudpickle
 
     from safe_rl.systems.registry import SYSTEMS
 
     for entry in driver_path:  # a system module next to the driver's script imports here too
         if entry not in sys.path:
             sys.path.append(entry)
-    for name, factory in systems.items():
-        SYSTEMS.setdefault(name, factory)
+    for name, blob in systems.items():
+        if name not in SYSTEMS:
+            try:
+                SYSTEMS[name] = cloudpickle.loads(blob)
+            except Exception:  # noqa: BLE001  (resolve_system names the problem, if there is one)
+                pass
     torch.set_num_threads(1)
     name = group_name(group)
     total = merged_config(group).runs * merged_config(group).trials
@@ -195,8 +205,10 @@ def run_groups(groups: Sequence[Sequence[ExperimentConfig]], checkpoints: Sequen
     if len(groups) != len(checkpoints):
         raise ValueError(f"{len(groups)} groups but {len(checkpoints)} checkpoints")
     cores = int(connect(address, cpus).get("CPU", 1))
+    from ray import cloudpickle
+
     used = {c.system for g in groups for c in g}
-    systems = {name: SYSTEMS[name] for name in used if name in SYSTEMS}
+    systems = {name: cloudpickle.dumps(SYSTEMS[name]) for name in used if name in SYSTEMS}
     tracker = _progress_actor() if progress else None
     remote = ray.remote(num_cpus=1, max_retries=0)(_task)
     pending = {remote.remote(list(g), str(ckpt), resume, device, tracker, list(sys.path), systems): g
