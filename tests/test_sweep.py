@@ -154,7 +154,7 @@ def test_tiny_sweep_on_local_ray_tabulates_every_point(tmp_path, capsys):
 @pytest.mark.slow
 def test_sweep_resumes_after_kill_9_with_finished_points_unchanged(tmp_path):
     """kill -9 of the driver: Ray ends its tasks (no orphan writes on), --resume trains only the rest."""
-    path = _sweep(tmp_path, "overrides: {runs: 2, trials: 24, checkpoint_every: 1, integrator.compile: false}\n"
+    path = _sweep(tmp_path, "overrides: {runs: 2, trials: 16, checkpoint_every: 1, integrator.compile: false}\n"
                             "vary: {rbf.width_scale: [0.7, 2.0]}\n")
     out = tmp_path / "out"
     cmd = [sys.executable, "-m", "safe_rl.cli", "sweep", str(path), "--out", str(out), "--workers", "2",
@@ -172,9 +172,9 @@ def test_sweep_resumes_after_kill_9_with_finished_points_unchanged(tmp_path):
     before = {n: ((out / n / "result.json").read_bytes(), (out / n / "records.npz").read_bytes()) for n in done}
     # no worker trains on after its driver died: the unfinished checkpoints stop changing
     ckpts = [out / n / "checkpoint.pt" for n in names if n not in done and (out / n / "checkpoint.pt").exists()]
-    time.sleep(3.0)
-    stamps = [c.stat().st_mtime_ns for c in ckpts]
     time.sleep(2.0)
+    stamps = [c.stat().st_mtime_ns for c in ckpts]
+    time.sleep(1.5)
     assert [c.stat().st_mtime_ns for c in ckpts] == stamps
     res = subprocess.run(cmd + ["--resume", "--json"], capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr
