@@ -122,7 +122,7 @@ def test_bound_cli_json_is_one_standard_object(capsys, tmp_path):
     assert "--directions must lie in [1, " in capsys.readouterr().err
 
 
-@pytest.mark.slow
+@pytest.mark.long  # two minutes of one core, cold: bash scripts/test.sh --long
 def test_pendulum_price_of_safety_to_the_global_optimum():
     """The issue's figures: the scan's minimum, cross-checked within 1 %, and the safe ceiling."""
     start = time.perf_counter()
