@@ -167,8 +167,8 @@ def _task(group, checkpoint: str, resume: bool, device: str, progress, driver_pa
         if name not in SYSTEMS:
             try:
                 SYSTEMS[name] = cloudpickle.loads(blob)
-            except Exception:  # noqa: BLE001  (resolve_system names the problem, if there is one)
-                pass
+            except Exception as err:  # noqa: BLE001  (resolve_system names the problem, if there is one)
+                log.debug("system %r not unpickled in the worker (%s); resolving it by name", name, err)
     torch.set_num_threads(1)
     name = group_name(group)
     total = merged_config(group).runs * merged_config(group).trials
