@@ -49,6 +49,20 @@ def timing(r: MemberResult) -> dict:
             "trained_with": r.trained_with}
 
 
+def train_planned(configs: list[ExperimentConfig], out_dir: Path, *, workers: int | None, resume: bool,
+                  device: str, progress: bool, address: str | None, share_lanes: bool = True,
+                  on_result: Callable[[list[MemberResult]], None] | None = None,
+                  while_waiting: Callable[[], object] | None = None) -> list[MemberResult]:
+    """Group ``configs`` by :func:`~safe_rl.reproduction.schedule.plan` for ``workers`` cores
+    and train the groups as Ray tasks, longest first, each checkpointing under ``out_dir``."""
+    schedule = plan(configs, workers or len(configs), share_lanes=share_lanes)
+    groups = sorted((g for w in schedule for g in w), key=group_cost, reverse=True)
+    log.info("groups: %s", ", ".join(group_name(g) for g in groups))
+    checkpoints = [experiment_paths(out_dir, group_name(g))[1] for g in groups]
+    return run_groups(groups, checkpoints, resume=resume, device=device, progress=progress, address=address,
+                      cpus=None if address else workers, on_result=on_result, while_waiting=while_waiting)
+
+
 def run_suite(configs: list[ExperimentConfig], out_dir: str | Path, *, resume: bool = False,
               workers: int | None = None, device: str = "cpu", progress: bool = True,
               share_lanes: bool = True, address: str | None = None,
@@ -67,14 +81,10 @@ def run_suite(configs: list[ExperimentConfig], out_dir: str | Path, *, resume: b
         workers = workers or max(1, os.cpu_count() or 1)
     connect(address, workers)  # a bad --address fails before anything is written
     out_dir.mkdir(parents=True, exist_ok=True)
-    schedule = plan(configs, workers or len(configs), share_lanes=share_lanes)
-    groups = sorted((g for w in schedule for g in w), key=group_cost, reverse=True)
-    log.info("groups: %s", ", ".join(group_name(g) for g in groups))
-    checkpoints = [experiment_paths(out_dir, group_name(g))[1] for g in groups]
     start = time.perf_counter()
-    results = run_groups(groups, checkpoints, resume=resume, device=device, progress=progress, address=address,
-                         cpus=None if address else workers, on_result=lambda rs: write_records(out_dir, rs),
-                         while_waiting=while_waiting)
+    results = train_planned(configs, out_dir, workers=workers, resume=resume, device=device, progress=progress,
+                            address=address, share_lanes=share_lanes,
+                            on_result=lambda rs: write_records(out_dir, rs), while_waiting=while_waiting)
     names = [c.name for c in configs]
     timings = sorted((timing(r) for r in results), key=lambda t: names.index(t["name"]))
     log.info("suite finished in %.1f s", time.perf_counter() - start)

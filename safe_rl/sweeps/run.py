@@ -23,12 +23,10 @@ import logging
 import os
 from pathlib import Path
 
-from safe_rl.reproduction.engine import MemberResult, connect, run_groups
-from safe_rl.reproduction.runner import experiment_paths, write_records
-from safe_rl.reproduction.schedule import group_cost, plan
+from safe_rl.reproduction.engine import MemberResult, connect
+from safe_rl.reproduction.runner import experiment_paths, train_planned, write_records
 from safe_rl.sweeps.report import paper_fit, point_row, write_effects, write_paper_fit, write_summary
 from safe_rl.sweeps.spec import Sweep, SweepPoint, load_sweep
-from safe_rl.training.lane_groups import group_name
 
 log = logging.getLogger(__name__)
 
@@ -120,11 +118,8 @@ def run_sweep(path: str | Path, out_dir: str | Path, *, resume: bool = False, ad
                                                                 sweep.swept))
 
     if todo:
-        schedule = plan([p.config for p in todo], cpus or len(todo))
-        groups = sorted((g for w in schedule for g in w), key=group_cost, reverse=True)
-        checkpoints = [experiment_paths(out_dir, group_name(g))[1] for g in groups]
-        run_groups(groups, checkpoints, resume=True, device=device, progress=progress, address=address,
-                   cpus=None if address else cpus, on_result=keep)
+        train_planned([p.config for p in todo], out_dir, workers=cpus, resume=True, device=device,
+                      progress=progress, address=address, on_result=keep)
     rows = [finished(out_dir, p) for p in sweep.points]
     missing = [p.name for p, r in zip(sweep.points, rows) if r is None]
     if missing:

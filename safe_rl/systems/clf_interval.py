@@ -11,6 +11,13 @@ from __future__ import annotations
 import torch
 
 
+def boundary_torque(lf: torch.Tensor, lg: torch.Tensor, lyapunov: torch.Tensor,
+                    alpha: float | torch.Tensor) -> torch.Tensor:
+    """The torque with ``lf + lg·u = −α·L`` exactly, elementwise (``−(lf + α·L)`` where ``lg = 0``)."""
+    safe_lg = torch.where(lg == 0, torch.ones_like(lg), lg)
+    return -(alpha * lyapunov + lf) / safe_lg
+
+
 def admissible_interval(lf: torch.Tensor, lg: torch.Tensor, lyapunov: torch.Tensor, alpha: float | torch.Tensor,
                         low: float, high: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """``[lo, hi] = {u ∈ [low, high] : lf + lg·u ≤ −α·L}`` elementwise, and whether it is non-empty.
@@ -29,8 +36,7 @@ def admissible_interval(lf: torch.Tensor, lg: torch.Tensor, lyapunov: torch.Tens
     """
     rhs = -alpha * lyapunov - lf  # need lg·u ≤ rhs
     positive, negative = lg > 0, lg < 0
-    safe_lg = torch.where(lg == 0, torch.ones_like(lg), lg)
-    bound = rhs / safe_lg
+    bound = boundary_torque(lf, lg, lyapunov, alpha)
     lo = torch.full_like(bound, low)
     hi = torch.full_like(bound, high)
     lo = torch.where(negative, bound.clamp(low, high), lo)  # u ≥ bound

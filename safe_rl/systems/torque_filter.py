@@ -20,7 +20,7 @@ from __future__ import annotations
 import torch
 
 from safe_rl.systems.base import ControlAffineSystem
-from safe_rl.systems.clf_interval import admissible_interval
+from safe_rl.systems.clf_interval import admissible_interval, boundary_torque
 
 
 class RawTorque(ControlAffineSystem):
@@ -158,8 +158,7 @@ class CLFFilteredTorque(RawTorque):
             # the nominal one: keeps the feedback continuous where L_g L changes sign
             wc = w.clamp(self._low, self._high)
             excess = lf + rate * lyap + lg * wc  # L̇ + rate·L of the nominal torque
-            safe_lg = torch.where(lg == 0, torch.ones_like(lg), lg)
-            u_b = -(lf + rate * lyap) / safe_lg
+            u_b = boundary_torque(lf, lg, lyap, rate)
             keep = (-excess / self.band).clamp(0.0, 1.0)
             keep = keep * keep * (3.0 - 2.0 * keep)  # smoothstep: a C1 gate
             w = torch.where(lg == 0, wc, u_b + keep * (wc - u_b))
