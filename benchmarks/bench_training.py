@@ -1,13 +1,14 @@
 """Lane-steps per second of the whole training loop against a straightforward reference.
 
 Ours: ``safe_rl.training.train`` (batched env + LyapunovConstraint transform + RBF networks +
-CACLA loss module's update) on ``--runs`` lanes. Reference, written for this comparison: one run
+CACLA loss module's update, the training step compiled as one graph) on ``--runs`` and on
+``--wide-runs`` lanes, and the same step eager. Reference, written for this comparison: one run
 at a time in a Python loop, ``scipy.integrate.solve_ivp`` (RK45) per 0.25 s interval on the same
 feedback law, and a numpy RBF CACLA update. With the ``bench`` extra installed, also the
 hand-written numba loop of ``benchmarks/numba_cacla.py`` (one run, RK4 × 40, the same features
 and updates, compiled). All are measured in the same process; the ratios are printed.
 
-    python benchmarks/bench_training.py [--runs 20] [--trials 30] [--ref-steps 300] [--compare-compiled]
+    python benchmarks/bench_training.py [--runs 20] [--wide-runs 200] [--trials 30] [--integrator native|torch]
 """
 
 from __future__ import annotations
@@ -69,62 +70,67 @@ def reference_cacla(steps: int, seed: int = 0) -> float:
     return steps / (time.perf_counter() - start)
 
 
-def ours(runs: int, trials: int, integrator: str, algorithm: str = "cacla", fast: bool = True) -> tuple[float, float]:
-    """``(lane-steps/s, seconds)`` of the real training loop, after a warm-up (compilation).
+def ours(runs: int, trials: int, integrator: str, compile_step: bool = True,
+         algorithm: str = "cacla") -> tuple[float, float, float]:
+    """``(lane-steps/s, seconds, first-call seconds)`` of the real training loop.
 
-    ``integrator``: ``native`` (the C interval, the shipped configs' choice), ``compiled``
-    (torch RK4 chunks under ``torch.compile``), ``eager``, or ``dopri5-matlab`` (the adaptive
-    Dormand-Prince at MATLAB's ode45 defaults). ``fast=False`` runs the plain path
-    (every action through the policy modules, the loss computing its own features, TorchRL's
-    ``env.step``): the same records, bitwise.
+    ``integrator``: ``native`` (the C interval, the shipped configs' choice), ``torch`` (the
+    pendulum's torch RK4, no C: inside a compiled step it is traced into the step's graph),
+    or ``dopri5-matlab`` (the adaptive Dormand-Prince at MATLAB's ode45 defaults; its step
+    stays eager). ``compile_step``: the training step as one ``torch.compile`` graph (the
+    shipped configs) or eager. The first call (a 2-trial run: compilation, kernel build) is
+    timed separately.
     """
-    cfg = ExperimentConfig(name="bench", algorithm=algorithm, runs=runs, trials=trials, seed=0, checkpoint_every=10**6)
+    cfg = ExperimentConfig(name="bench", algorithm=algorithm, runs=runs, trials=trials, seed=0, checkpoint_every=10**6,
+                           compile=compile_step)
     if integrator == "dopri5-matlab":  # MATLAB's ode45 defaults, the adaptive torch Dormand-Prince
         cfg.integrator = IntegratorConfig(method="dopri5", rtol=1e-3, atol=1e-6)
     else:
-        cfg.integrator = dataclasses.replace(cfg.integrator, method="rk4", substeps=40, chunk=10,
-                                             compile=integrator == "compiled", native=integrator == "native")
-    train(dataclasses.replace(cfg, trials=2), progress=False, fast=fast)  # warm-up / compile
-    result = train(cfg, progress=False, fast=fast)
-    return result.lane_steps / result.seconds, result.seconds
+        cfg.integrator = IntegratorConfig(method="rk4", substeps=40, chunk=10, native=integrator == "native")
+    start = time.perf_counter()
+    train(dataclasses.replace(cfg, trials=2), progress=False)  # first call: compile / build
+    first = time.perf_counter() - start
+    result = train(cfg, progress=False)
+    return result.lane_steps / result.seconds, result.seconds, first
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--runs", type=int, default=20)
+    parser.add_argument("--wide-runs", type=int, default=200, help="the second, wide lane count (0: skip)")
     parser.add_argument("--trials", type=int, default=30)
     parser.add_argument("--ref-steps", type=int, default=300)
     parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--integrator", choices=("native", "compiled", "eager", "dopri5-matlab"), default="native",
-                        help="native: the C RK4 interval; compiled/eager: torch RK4; dopri5-matlab: rtol 1e-3, atol 1e-6")
-    parser.add_argument("--compare-compiled", action="store_true",
-                        help="also time the torch.compile'd RK4 chunks (a cold compile takes minutes)")
+    parser.add_argument("--integrator", choices=("native", "torch", "dopri5-matlab"), default="native",
+                        help="native: the C RK4 interval; torch: the torch RK4 (no C); dopri5-matlab: rtol 1e-3, atol 1e-6")
+    parser.add_argument("--no-eager", action="store_true", help="skip the eager-step row")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     ref = reference_cacla(args.ref_steps)
+    print(f"reference (1 lane, scipy solve_ivp per interval, numpy RBF): {ref:10.1f} lane-steps/s")
     try:
         import numba_cacla
     except ImportError:  # the bench extra is not installed
-        numba_rate = numba_first = None
+        numba_rate = None
+        print("numba one-lane loop: not measured (pip install -e .[bench])")
     else:
         numba_rate, numba_first = numba_cacla.lane_steps_per_second()
-    rate, seconds = ours(args.runs, args.trials, args.integrator)
-    plain_rate, plain_seconds = ours(args.runs, args.trials, args.integrator, fast=False)
-    print(f"reference (1 lane, scipy solve_ivp per interval, numpy RBF): {ref:10.1f} lane-steps/s")
-    print(f"safe_rl   ({args.runs} lanes, rk4x40 {args.integrator}, {args.threads} thread): {rate:10.1f} lane-steps/s  "
-          f"({seconds:.1f} s for {args.runs}x{args.trials} trials)")
-    print(f"  same, plain path (policy modules, loss features, TorchRL env.step): {plain_rate:10.1f} lane-steps/s  "
-          f"({plain_seconds:.1f} s)")
-    if args.compare_compiled and args.integrator != "compiled":
-        comp_rate, comp_seconds = ours(args.runs, args.trials, "compiled")
-        print(f"  same, torch.compile'd RK4 chunks instead: {comp_rate:10.1f} lane-steps/s  ({comp_seconds:.1f} s); "
-              f"{args.integrator} {rate / comp_rate:.2f}x")
-    if numba_rate is not None:
-        print(f"numba one-lane loop (benchmarks/numba_cacla.py): {numba_rate:10.1f} lane-steps/s  "
-              f"(first call {numba_first:.1f} s); safe_rl at {args.runs} lanes is {rate / numba_rate:.2f}x it per core")
-    else:
-        print("numba one-lane loop: not measured (pip install -e .[bench])")
-    print(f"ratio: {rate / ref:.1f}x the reference; fast path {rate / plain_rate:.2f}x the plain path")
+        print(f"numba one-lane loop (benchmarks/numba_cacla.py):             {numba_rate:10.1f} lane-steps/s  "
+              f"(first call {numba_first:.1f} s)")
+    label = {"native": "rk4x40 native", "torch": "rk4x40 torch, no C", "dopri5-matlab": "dopri5 rtol 1e-3"}[args.integrator]
+    lanes = [args.runs] + ([args.wide_runs] if args.wide_runs else [])
+    for n in lanes:
+        rate, seconds, first = ours(n, args.trials, args.integrator)
+        vs_numba = f"; {rate / numba_rate:.2f}x numba per core" if numba_rate else ""
+        print(f"safe_rl {n:4d} lanes, {label}, compiled step: {rate:10.1f} lane-steps/s  "
+              f"({seconds:.1f} s for {n}x{args.trials} trials; first call {first:.1f} s)  "
+              f"{rate / ref:.1f}x the reference{vs_numba}")
+    if not args.no_eager:
+        rate, seconds, first = ours(args.runs, args.trials, args.integrator, compile_step=False)
+        print(f"safe_rl {args.runs:4d} lanes, {label}, eager step:    {rate:10.1f} lane-steps/s  "
+              f"({seconds:.1f} s; first call {first:.1f} s)  {rate / ref:.1f}x the reference")
+    print(f"({args.threads} thread{'s' if args.threads > 1 else ''}; lane-steps/s = decisions of 0.25 s per second "
+          "of wall time)")
 
 
 if __name__ == "__main__":

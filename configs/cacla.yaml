@@ -8,6 +8,7 @@ gamma: 0.5
 seed: 5
 paper_end_time: 20.50
 checkpoint_every: 50
+compile: true          # each training step as one torch.compile graph (safe_rl/training/step.py)
 cacla:
   alpha_critic: 0.3
   alpha_actor: 0.1

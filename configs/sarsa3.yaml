@@ -8,6 +8,7 @@ gamma: 0.5
 seed: 3
 paper_end_time: 20.88
 checkpoint_every: 50
+compile: true          # each training step as one torch.compile graph (safe_rl/training/step.py)
 sarsa:
   alpha: 0.3
   epsilon_start: 0.1

@@ -52,6 +52,7 @@ def _train(args: argparse.Namespace) -> int:
         cfg = cfg.quick()
     if args.no_compile:
         cfg.integrator.compile = False
+        cfg = dataclasses.replace(cfg, compile=False)
     overrides = {k: getattr(args, k) for k in ("runs", "trials", "seed") if getattr(args, k) is not None}
     if overrides:
         cfg = dataclasses.replace(cfg, **overrides)
@@ -251,7 +252,8 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--runs", type=int, default=None, help="override the config's runs")
     tr.add_argument("--trials", type=int, default=None, help="override the config's trials")
     tr.add_argument("--seed", type=int, default=None, help="override the config's seed")
-    tr.add_argument("--no-compile", action="store_true", help="run the integrator eagerly")
+    tr.add_argument("--no-compile", action="store_true",
+                    help="compile nothing: the training step and the integrator run eagerly (same numbers to rounding)")
     tr.add_argument("--no-progress", action="store_true", help="no progress bar")
     tr.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     tr.set_defaults(func=_train)

@@ -126,7 +126,7 @@ def test_gradients_reach_only_intended_parameters():
     assert g[0].abs().sum() == 0 and g[1].abs().sum() > 0  # only the taken action's weights
 
 
-# ---- fast path = plain path ------------------------------------------------------------------
+# ---- closed-form update = autograd step of the loss ------------------------------------------------------------------
 @pytest.mark.parametrize("lanes", [None, 6])
 def test_cacla_closed_form_step_equals_autograd_step(lanes):
     plain, pa, pc = cacla(lanes, seed=11)
@@ -150,32 +150,6 @@ def test_sarsa_closed_form_step_equals_autograd_step(lanes):
     sgd([qp.weight], 0.3, plain(td)["loss_qvalue"])
     fast.sgd_step(td, 0.3)
     assert torch.allclose(qf.weight, qp.weight, atol=1e-13)
-
-
-def _loss_and_nets(algorithm: str):
-    """A loss with random weights on 6 lanes, its networks, and the network whose φ it uses."""
-    if algorithm == "cacla":
-        loss, actor, critic = cacla(6, seed=5)
-        return loss, [actor, critic], critic
-    q = random_weights(rbf(num_outputs=2, num_lanes=6), 3)
-    return SARSALoss(TensorDictModule(q, ["observation"], ["action_value"]), gamma=0.5), [q], q
-
-
-@pytest.mark.parametrize("algorithm", ["cacla", "sarsa"])
-def test_sgd_step_with_given_features_is_bitwise_the_same(algorithm):
-    """What the training loop's fast path hands the loss (φ(s), φ(s')) changes nothing."""
-    td = transitions(6, seed=2, k=None if algorithm == "cacla" else 2)
-    rates = (0.3, 0.1) if algorithm == "cacla" else (0.3,)
-    own, own_nets, _ = _loss_and_nets(algorithm)
-    given, given_nets, feature_net = _loss_and_nets(algorithm)
-    before = [n.weight.clone() for n in own_nets]
-    d_own = own.sgd_step(td, *rates)
-    feats = (feature_net.features(td["observation"]), feature_net.features(td["next", "observation"]))
-    extra = {} if algorithm == "cacla" else {"next_values": feature_net.readout(feats[1])}  # SARSA's Q(s', ·)
-    d_given = given.sgd_step(td, *rates, features=feats, **extra)
-    assert torch.equal(d_own, d_given)
-    assert all(torch.equal(a.weight, b.weight) for a, b in zip(own_nets, given_nets))
-    assert any(not torch.equal(w, n.weight) for w, n in zip(before, own_nets))  # a real update happened
 
 
 def test_a_batch_of_lanes_equals_single_lane_runs():

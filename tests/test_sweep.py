@@ -119,7 +119,7 @@ def test_a_missing_or_bad_base_is_named(tmp_path, capsys, text, word):
     assert len(err.splitlines()) == 1 and word in err and "sweep.yaml" in err
 
 
-TINY = ("overrides: {runs: 2, trials: 4, checkpoint_every: 2, integrator.compile: false}\n"
+TINY = ("overrides: {runs: 2, trials: 4, checkpoint_every: 2, integrator.compile: false, compile: false}\n"
         "vary: {rbf.width_scale: [2.0]}\ngrid: {seed: [3, 4]}\n")
 
 
@@ -154,7 +154,7 @@ def test_tiny_sweep_on_local_ray_tabulates_every_point(tmp_path, capsys):
 @pytest.mark.slow
 def test_sweep_resumes_after_kill_9_with_finished_points_unchanged(tmp_path):
     """kill -9 of the driver: Ray ends its tasks (no orphan writes on), --resume trains only the rest."""
-    path = _sweep(tmp_path, "overrides: {runs: 2, trials: 16, checkpoint_every: 1, integrator.compile: false}\n"
+    path = _sweep(tmp_path, "overrides: {runs: 2, trials: 16, checkpoint_every: 1, integrator.compile: false, compile: false}\n"
                             "vary: {rbf.width_scale: [0.7, 2.0]}\n")
     out = tmp_path / "out"
     cmd = [sys.executable, "-m", "safe_rl.cli", "sweep", str(path), "--out", str(out), "--workers", "2",

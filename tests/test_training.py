@@ -62,19 +62,45 @@ def test_same_seed_same_result_and_resume_is_exact(algorithm, tmp_path):
 
 
 @pytest.mark.parametrize("algorithm", ["sarsa", "cacla"])
-def test_fast_agent_path_equals_the_policy_module_path(algorithm):
-    """φ(s') computed once and reused (the default) gives bitwise the records of the plain path."""
+def test_the_loop_equals_torchrl_env_step_and_the_loss_module(algorithm):
+    """Each step of the loop replayed through TorchRL: ``env.step`` on the same state and
+    action gives the same next state, and the loss module's ``sgd_step`` on that transition
+    gives the same weights."""
+    from tensordict import TensorDict
+
+    from safe_rl.training.loop import _Run
+
     # the double integrator: short trials, so many resets (and actions after them) in few steps
     cfg = ExperimentConfig(name=f"t-{algorithm}", algorithm=algorithm, system="double_integrator", runs=3,
                            trials=10, seed=5, checkpoint_every=100, gamma=0.9)
     cfg.sarsa.values = [0.2, 0.8]
     cfg.rbf.centers = [9, 9]
-    cfg.integrator = dataclasses.replace(cfg.integrator, method="rk4", substeps=4, chunk=4, compile=False)
-    fast = train(cfg, progress=False)
-    plain = train(cfg, progress=False, fast=False)
-    for name, value in fast.records.as_dict().items():
-        assert torch.equal(value.nan_to_num(-1), getattr(plain.records, name).nan_to_num(-1)), name
-    assert not fast.records.truncated.all() and fast.records.mean_w.std() > 0
+    cfg.integrator = dataclasses.replace(cfg.integrator, method="rk4", substeps=4, chunk=4, compile=False, native=False)
+    run, twin = _Run(cfg, "cpu"), _Run(cfg, "cpu")  # twin: the same weights, updated by sgd_step
+    resets = 0
+    for _ in range(150):
+        before = run.lanes
+        td = TensorDict({"observation": before.x, "time": before.t, "action": before.action}, batch_size=[3])
+        nxt = run.env.step(td.clone())["next"]
+        run.step()
+        for key in ("observation", "time"):  # (the loop's state after a reset is the start state)
+            got = getattr(run.lanes, {"observation": "x", "time": "t"}[key])
+            keep = ~nxt["done"].squeeze(-1)
+            assert torch.equal(got[keep], nxt[key][keep]), key
+        td["learn"] = (before.trial < cfg.trials).unsqueeze(-1)
+        if algorithm == "sarsa":  # a' is the action the loop takes next (where no lane was reset)
+            nxt["action"] = run.lanes.action
+        td["next"] = nxt
+        resets += int(nxt["done"].sum())
+        rates = (cfg.sarsa.alpha,) if algorithm == "sarsa" else (cfg.cacla.alpha_critic, cfg.cacla.alpha_actor)
+        if algorithm == "cacla" or not bool(nxt["done"].any()):
+            twin.agent.loss.sgd_step(td, *rates)
+            for name, net in run.agent.networks.items():
+                assert torch.equal(net.weight, twin.agent.networks[name].weight), name
+        else:  # a reset lane's next action is a fresh start, not SARSA's target a': resync the twin
+            for name, net in run.agent.networks.items():
+                twin.agent.networks[name].weight.data.copy_(net.weight)
+    assert resets > 3
 
 
 def test_checkpoint_errors_are_clear_and_overwrite_nothing(tmp_path):

@@ -227,8 +227,8 @@ def test_training_stops_with_the_lane_of_a_non_finite_state():
     cfg = ExperimentConfig(algorithm="sarsa", runs=3, trials=2)
     cfg.integrator.compile = False
     run = _Run(cfg, "cpu")
-    obs = run.root.get("observation").clone()
+    obs = run.lanes.x.clone()
     obs[2, 1] = math.nan
-    run.root.set("observation", obs)
+    run.lanes = run.lanes._replace(x=obs)
     with pytest.raises(NonFiniteStateError, match="lane 2 .*step 1 of trial 1"):
         run.step()

@@ -190,21 +190,59 @@ class NativeRK4:
         self.substeps = int(substeps)
         self._fn = build(system.source + "\n" + KERNEL_SOURCE.read_text()).safe_rl_rk4_interval
         self._constants = torch.tensor(system.constants, dtype=torch.float64)
+        self.handle = _register(self)
 
     def __call__(self, x: torch.Tensor, prepared: torch.Tensor) -> IntervalResult:
-        """Integrate every lane of ``x`` (``(N, n)``, float64, CPU) with ``prepared`` held."""
+        """Integrate every lane of ``x`` (``(N, n)``, float64, CPU) with ``prepared`` held.
+
+        Inside ``torch.compile`` the call is the custom operator ``safe_rl::native_rk4``, so a
+        compiled training step keeps the interval in its graph (one opaque node).
+        """
         s = self.system
         if x.device.type != "cpu" or prepared.device.type != "cpu":
             raise ValueError("the native RK4 kernel runs on the CPU only")
         if x.ndim != 2 or x.shape[1] != s.state_dim or prepared.shape != (x.shape[0], s.prep_dim):
             raise ValueError(f"expected x (N, {s.state_dim}) and prepared (N, {s.prep_dim}), got "
                              f"{tuple(x.shape)} and {tuple(prepared.shape)}")
-        x = x.to(torch.float64).contiguous()
-        q = prepared.to(torch.float64).contiguous()
+        x, q = x.to(torch.float64), prepared.to(torch.float64)
+        run = native_rk4 if torch.compiler.is_compiling() else self.run
+        x_out, hit, hit_time = run(x, q, self.handle)
+        return IntervalResult(x=x_out, hit=hit, hit_time=hit_time, attempts=self.substeps)
+
+    def run(self, x: torch.Tensor, prepared: torch.Tensor, handle: int | None = None):
+        """The C loop itself: ``(x_out, hit, hit_time)`` for float64 CPU inputs."""
+        x, q = x.contiguous(), prepared.contiguous()
         n = x.shape[0]
         x_out = torch.empty_like(x)
         hit = torch.empty(n, dtype=torch.bool)
         hit_time = torch.empty(n, dtype=torch.float64)
         self._fn(n, x.data_ptr(), q.data_ptr(), self._constants.data_ptr(), self.duration, self.substeps,
                  x_out.data_ptr(), hit.data_ptr(), hit_time.data_ptr())
-        return IntervalResult(x=x_out, hit=hit, hit_time=hit_time, attempts=self.substeps)
+        return x_out, hit, hit_time
+
+
+#: one kernel per distinct (system, interval, substeps), by handle, so that the custom operator
+#: (which takes plain values) can find it; equal kernels share a handle, so a compiled graph that
+#: names it serves every env of that system
+_KERNELS: dict[int, NativeRK4] = {}
+_HANDLES: dict[tuple, int] = {}
+
+
+def _register(kernel: NativeRK4) -> int:
+    key = (kernel.system, kernel.duration, kernel.substeps)
+    if key not in _HANDLES:
+        _HANDLES[key] = len(_HANDLES)
+        _KERNELS[_HANDLES[key]] = kernel
+    return _HANDLES[key]
+
+
+@torch.library.custom_op("safe_rl::native_rk4", mutates_args=(), device_types="cpu")
+def native_rk4(x: torch.Tensor, prepared: torch.Tensor, handle: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """:meth:`NativeRK4.run` of the kernel ``handle`` as a torch operator (for ``torch.compile``)."""
+    return _KERNELS[handle].run(x, prepared)
+
+
+@native_rk4.register_fake
+def _native_rk4_shapes(x, prepared, handle):
+    n = x.shape[0]
+    return torch.empty_like(x), x.new_empty(n, dtype=torch.bool), x.new_empty(n)

@@ -115,8 +115,9 @@ def integrate_rk4(rhs: ColumnRhs | Callable, x0: torch.Tensor, w: torch.Tensor, 
         x, t, hit, *seg = fn(x, w, t, hit, *seg)
     hit_time = torch.full_like(t, duration)
     # the refinement changes nothing for lanes that did not enter the goal (their state and
-    # ``hit_time = duration`` pass through), so it only runs when one did
-    if event is not None and bool(hit.any()):
+    # ``hit_time = duration`` pass through), so eagerly it only runs when one did; inside a
+    # compiled graph it always runs (no data-dependent branch to break the graph)
+    if event is not None and (torch.compiler.is_compiling() or bool(hit.any())):
         refine = refine_fn or (lambda *a: rk4_refine(event, h, duration, *a))
         x, hit_time = refine(x, hit, *seg)
     return IntervalResult(x=torch.cat(x, -1), hit=hit.squeeze(-1), hit_time=hit_time.squeeze(-1),

@@ -117,7 +117,15 @@ class GaussianNoise(TensorDictModuleBase):
 
     def sample(self, loc: torch.Tensor, sigma: torch.Tensor) -> torch.Tensor:
         """``loc + σ·ξ`` on plain tensors (what :meth:`forward` writes; same draws)."""
-        xi = _draw(torch.randn, self.generator, loc.shape, loc)
+        return self.perturb(loc, sigma, self.draw(loc))
+
+    def draw(self, loc: torch.Tensor) -> torch.Tensor:
+        """The standard normal ``ξ`` of one action per lane, shaped like ``loc``."""
+        return _draw(torch.randn, self.generator, loc.shape, loc)
+
+    @staticmethod
+    def perturb(loc: torch.Tensor, sigma: torch.Tensor, xi: torch.Tensor) -> torch.Tensor:
+        """``loc + σ·ξ`` for given draws (no randomness: a compiled training step can run it)."""
         return loc + sigma * xi
 
 
@@ -156,13 +164,24 @@ class EpsilonGreedy(TensorDictModuleBase):
     def select(self, q: torch.Tensor, epsilon: torch.Tensor) -> torch.Tensor:
         """The chosen index per lane from values ``q`` ``(N, K)`` and ``ε`` ``(N, 1)`` (same draws
         as :meth:`forward`)."""
-        eps = epsilon.reshape(q.shape[:-1])
+        return self.choose(q, epsilon, *self.draw(q))
+
+    def draw(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The uniform draws of one choice per lane: ``(u (N, K), explore (N,))``, in that order."""
         u = _draw(torch.rand, self.generator, q.shape, q)
+        return u, _draw(torch.rand, self.generator, q.shape[:-1], q)
+
+    def choose(self, q: torch.Tensor, epsilon: torch.Tensor, u: torch.Tensor, explore: torch.Tensor) -> torch.Tensor:
+        """The ε-greedy index for given draws (no randomness: a compiled training step can run it).
+
+        ``u`` breaks ties (``tie_break="random"``) and, scaled by ``K``, is the random index;
+        a lane explores where ``explore < ε``.
+        """
+        eps = epsilon.reshape(q.shape[:-1])
         ties = q == q.max(-1, keepdim=True).values
         if self.tie_break == "random":
             greedy = torch.where(ties, u, -1.0).argmax(-1)  # a uniformly random maximiser
         else:
             greedy = ties.to(torch.int8).argmax(-1)  # the first maximiser
-        explore = _draw(torch.rand, self.generator, eps.shape, q) < eps
         random_index = (u[..., 0] * q.shape[-1]).long().clamp_max(q.shape[-1] - 1)
-        return torch.where(explore, random_index, greedy)
+        return torch.where(explore < eps, random_index, greedy)

@@ -8,7 +8,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule
 from tensordict.utils import NestedKey
-from safe_rl.objectives.linear import TD0Loss, add_outer, learn_mask, rbf_of, reduce
+from safe_rl.objectives.linear import TD0Loss, add_outer, learn_mask, rbf_of, reduce, td_delta
 
 
 class CACLALoss(TD0Loss):
@@ -85,9 +85,7 @@ class CACLALoss(TD0Loss):
         nxt = tensordict.get("next")
         with torch.no_grad():
             v_next = self._value(nxt)
-        not_terminal = (~nxt.get(k.terminated)).to(v_next.dtype)
-        target = nxt.get(k.reward) + self.gamma * not_terminal * v_next
-        return target - self._value(tensordict)
+        return td_delta(nxt.get(k.reward), nxt.get(k.terminated), v_next, self._value(tensordict), self.gamma)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         k = self.tensor_keys
@@ -103,37 +101,47 @@ class CACLALoss(TD0Loss):
                            "td_error": delta.detach()}, batch_size=[])
 
     @torch.no_grad()
-    def sgd_step(self, tensordict: TensorDictBase, lr_value: float, lr_actor: float, *,
-                 features: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
+    def sgd_step(self, tensordict: TensorDictBase, lr_value: float, lr_actor: float) -> torch.Tensor:
         """The SGD step of :meth:`forward` (``reduction="sum"``) in closed form; returns ``δ``.
 
-        Requires both networks to be :class:`~safe_rl.modules.RBFNetwork` (linear in weights).
-        ``features=(φ(s), φ(s'))`` passes the critic's activations when the caller already has
-        them (bitwise the same result; the actor reuses them when it shares the critic's grid).
+        Requires both networks to be :class:`~safe_rl.modules.RBFNetwork` (linear in weights);
+        the arithmetic is :meth:`update`'s.
         """
+        critic, actor = self._rbf_networks()
+        k = self.tensor_keys
+        nxt = tensordict.get("next")
+        obs = tensordict.get(k.observation)
+        phi = critic.features(obs)
+        phi_actor = phi if self._shared_features else actor.features(obs)
+        return self.update(phi, phi_actor, critic.features(nxt.get(k.observation)), nxt.get(k.reward),
+                           nxt.get(k.terminated), tensordict.get(k.action), learn_mask(tensordict, k.learn, phi[..., :1]),
+                           lr_value, lr_actor)
+
+    @torch.no_grad()
+    def update(self, phi: torch.Tensor, phi_actor: torch.Tensor, phi_next: torch.Tensor, reward: torch.Tensor,
+               terminated: torch.Tensor, action: torch.Tensor, learn: torch.Tensor, lr_value, lr_actor) -> torch.Tensor:
+        """Eq. 6 and 9 on the RBF weights, in place, from the activations; returns ``δ`` ``(N, 1)``.
+
+        ``phi``/``phi_next``: the critic's ``φ(s)``, ``φ(s')``; ``phi_actor``: the actor's
+        ``φ(s)`` (the same tensor when they share a grid); ``learn``: a 0/1 weight per
+        transition. Tensors only, no randomness: what :meth:`sgd_step` and the compiled
+        training step both run.
+        """
+        critic, actor = self._rbf_networks()
+        delta = td_delta(reward, terminated, critic.readout(phi_next), critic.readout(phi), self.gamma)
+        mean = actor.readout(phi_actor)
+        positive = (delta > 0).to(mean.dtype) * learn
+        add_outer(critic.weight, lr_value * learn * delta, phi, critic.num_lanes is not None)
+        add_outer(actor.weight, lr_actor * positive * (action.to(mean.dtype) - mean), phi_actor,
+                  actor.num_lanes is not None)
+        return delta
+
+    def _rbf_networks(self):
         critic, actor = rbf_of(self.value_network), rbf_of(self.actor_network)
         if critic is None or actor is None or self.reduction != "sum":
             raise TypeError("sgd_step needs RBFNetwork actor and critic and reduction='sum'; "
                             "use forward() with an optimizer otherwise")
-        k = self.tensor_keys
-        nxt = tensordict.get("next")
-        obs = tensordict.get(k.observation)
-        if features is None:
-            features = (critic.features(obs), critic.features(nxt.get(k.observation)))
-        phi, phi_next = features  # (N, U) each
-        v = critic.readout(phi)
-        v_next = critic.readout(phi_next)
-        not_terminal = (~nxt.get(k.terminated)).to(v.dtype)
-        delta = nxt.get(k.reward) + self.gamma * not_terminal * v_next - v  # (N, 1)
-        mask = learn_mask(tensordict, k.learn, delta)
-        phi_a = phi if self._shared_features else actor.features(obs)
-        mean = actor.readout(phi_a)
-        action = tensordict.get(k.action).to(mean.dtype)
-        positive = (delta > 0).to(mean.dtype) * mask
-        lanes = critic.num_lanes is not None
-        add_outer(critic.weight, lr_value * mask * delta, phi, lanes)
-        add_outer(actor.weight, lr_actor * positive * (action - mean), phi_a, actor.num_lanes is not None)
-        return delta
+        return critic, actor
 
 
 def _same_grid(a, b) -> bool:

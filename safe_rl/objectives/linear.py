@@ -48,6 +48,13 @@ def reduce(loss: torch.Tensor, reduction: str) -> torch.Tensor:
     raise ValueError(f"reduction must be 'sum', 'mean' or 'none', got {reduction!r}")
 
 
+def td_delta(reward: torch.Tensor, terminated: torch.Tensor, next_value: torch.Tensor, value: torch.Tensor,
+             gamma: float) -> torch.Tensor:
+    """The TD(0) error ``δ = r + γ·v'·(1 − terminated) − v``, the one definition both losses use."""
+    not_terminal = (~terminated).to(value.dtype)
+    return reward + gamma * not_terminal * next_value - value
+
+
 def learn_mask(tensordict: TensorDictBase, key, like: torch.Tensor) -> torch.Tensor:
     """Per-transition 0/1 weight from ``key`` (all ones if the entry is absent)."""
     mask = tensordict.get(key, None)

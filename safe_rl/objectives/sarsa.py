@@ -8,7 +8,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule
 from tensordict.utils import NestedKey
-from safe_rl.objectives.linear import TD0Loss, add_outer, learn_mask, rbf_of, reduce
+from safe_rl.objectives.linear import TD0Loss, add_outer, learn_mask, rbf_of, reduce, td_delta
 
 
 class SARSALoss(TD0Loss):
@@ -62,8 +62,8 @@ class SARSALoss(TD0Loss):
         nxt = tensordict.get("next")
         with torch.no_grad():
             q_next = self._q(nxt, nxt.get(k.action))
-        not_terminal = (~nxt.get(k.terminated)).to(q_next.dtype)
-        return nxt.get(k.reward) + self.gamma * not_terminal * q_next - self._q(tensordict, tensordict.get(k.action))
+        return td_delta(nxt.get(k.reward), nxt.get(k.terminated), q_next, self._q(tensordict, tensordict.get(k.action)),
+                        self.gamma)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         delta = self.td_error(tensordict)
@@ -72,33 +72,38 @@ class SARSALoss(TD0Loss):
                            "td_error": delta.detach()}, batch_size=[])
 
     @torch.no_grad()
-    def sgd_step(self, tensordict: TensorDictBase, lr: float, *,
-                 features: tuple[torch.Tensor, torch.Tensor] | None = None,
-                 next_values: torch.Tensor | None = None) -> torch.Tensor:
+    def sgd_step(self, tensordict: TensorDictBase, lr: float) -> torch.Tensor:
         """The SGD step of :meth:`forward` (``reduction="sum"``) in closed form; returns ``δ``.
 
-        ``next_values`` is ``Q(s', ·)`` under the current weights, ``(N, K)``, when the caller
-        already has it (it chose ``a'`` from it); it must be ``readout(φ(s'))``.
-
-        ``features=(φ(s), φ(s'))`` passes activations the caller already computed (a training
-        loop that chose ``a'`` from ``φ(s')`` and keeps ``φ(s')`` for the next step): the
-        result is bitwise the same as without them, at a third of the feature cost.
+        Requires an :class:`~safe_rl.modules.RBFNetwork` Q; the arithmetic is :meth:`update`'s.
         """
+        net = self._rbf_network()
+        k = self.tensor_keys
+        nxt = tensordict.get("next")
+        phi = net.features(tensordict.get(k.observation))
+        next_values = net.readout(net.features(nxt.get(k.observation)))
+        return self.update(phi, next_values, tensordict.get(k.action), nxt.get(k.action), nxt.get(k.reward),
+                           nxt.get(k.terminated), learn_mask(tensordict, k.learn, phi[..., :1]), lr)
+
+    @torch.no_grad()
+    def update(self, phi: torch.Tensor, next_values: torch.Tensor, action: torch.Tensor, next_action: torch.Tensor,
+               reward: torch.Tensor, terminated: torch.Tensor, learn: torch.Tensor, lr) -> torch.Tensor:
+        """Eq. 3 on the RBF weights, in place: ``w_a ← w_a + α·δ·φ(s)``; returns ``δ`` ``(N, 1)``.
+
+        ``phi``: ``φ(s)``; ``next_values``: ``Q(s', ·)`` under the current weights, ``(N, K)``
+        (the values ``a'`` was chosen from); ``learn``: a 0/1 weight per transition. Tensors
+        only, no randomness: what :meth:`sgd_step` and the compiled training step both run.
+        """
+        net = self._rbf_network()
+        a = action.long().reshape(-1)
+        q_sa = net.readout(phi).gather(-1, a.unsqueeze(-1))
+        q_next = next_values.gather(-1, next_action.long().reshape(-1, 1))
+        delta = td_delta(reward, terminated, q_next, q_sa, self.gamma)
+        add_outer(net.weight, lr * learn * delta, phi, net.num_lanes is not None, output_index=a)
+        return delta
+
+    def _rbf_network(self):
         net = rbf_of(self.qvalue_network)
         if net is None or self.reduction != "sum":
             raise TypeError("sgd_step needs an RBFNetwork Q and reduction='sum'; use forward() otherwise")
-        k = self.tensor_keys
-        nxt = tensordict.get("next")
-        if features is None:
-            features = (net.features(tensordict.get(k.observation)), net.features(nxt.get(k.observation)))
-        phi, phi_next = features
-        a = tensordict.get(k.action).long().reshape(-1)
-        q_sa = net.readout(phi).gather(-1, a.unsqueeze(-1))
-        if next_values is None:
-            next_values = net.readout(phi_next)
-        q_next = next_values.gather(-1, nxt.get(k.action).long().reshape(-1, 1))
-        not_terminal = (~nxt.get(k.terminated)).to(q_sa.dtype)
-        delta = nxt.get(k.reward) + self.gamma * not_terminal * q_next - q_sa
-        mask = learn_mask(tensordict, k.learn, delta)
-        add_outer(net.weight, lr * mask * delta, phi, net.num_lanes is not None, output_index=a)
-        return delta
+        return net

@@ -1,12 +1,19 @@
-"""Build the networks, policy and loss of an experiment, and apply one online update."""
+"""The learner of an experiment: its networks, exploration module and TorchRL loss module.
+
+One class per algorithm (:class:`CaclaAgent`, :class:`SarsaAgent`). Each owns what the training
+step (:mod:`safe_rl.training.step`) asks of a learner, on plain tensors: the features ``φ`` of
+a state, the random draws of one step (made eagerly, from the experiment's generator), the
+action from given draws, and one online update through the loss module's
+:meth:`~safe_rl.objectives.CACLALoss.update` (the arithmetic of its ``sgd_step``). Nothing here
+is random except :meth:`draws`, so the step that calls the rest can be compiled as one graph.
+"""
 
 from __future__ import annotations
 
 import contextlib
-from dataclasses import dataclass, field
+from abc import ABC, abstractmethod
 
 import torch
-from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictSequential
 
 from safe_rl.modules import EpsilonGreedy, GaussianNoise, LaneGenerators, RBFNetwork
@@ -41,187 +48,160 @@ def _flat_start(net: RBFNetwork, system: ControlAffineSystem, value: float, devi
         net.weight.fill_(float(value / mean_activation))
 
 
-@dataclass
-class Agent:
-    """Policy (network + exploration), loss module and the per-lane exploration schedule.
+class Agent(ABC):
+    """Networks (one weight set per lane), exploration module, policy and loss of one experiment.
 
-    The loop drives it with three calls per step: :meth:`start` once (the first action),
-    :meth:`learn` after every ``env.step`` (SARSA first picks ``a'`` at ``s'``, its on-policy
-    target; then one SGD step through the loss module) and :meth:`proceed` on the next root
-    (the action there, after a partial reset of the lanes that finished a trial).
-
-    With ``fast=True`` (default) the agent computes ``φ(s')`` once per step and hands it to
-    the exploration module's tensor method and to the loss's ``sgd_step(features=...)``,
-    keeping it as the next step's ``φ(s)``; with ``fast=False`` every action goes through the
-    ``TensorDictSequential`` policy and the loss recomputes its own features. Both give
-    bitwise the same actions and weights (``tests/test_training.py``); the fast one costs a
-    third of the feature work and none of the tensordict plumbing.
+    Attributes:
+        networks: the RBF networks by role (their weights are what a checkpoint holds).
+        loss: the TorchRL loss module whose ``update`` trains them.
+        exploration: the exploration module (its generator is the experiment's).
+        policy: ``observation -> action`` as a ``TensorDictSequential`` (network, then
+            exploration), for use outside the training loop.
     """
 
-    cfg: ExperimentConfig
-    policy: TensorDictSequential
-    loss: CACLALoss | SARSALoss
     networks: dict[str, RBFNetwork]
+    loss: CACLALoss | SARSALoss
     exploration: GaussianNoise | EpsilonGreedy
-    fast: bool = True
-    _phi: torch.Tensor | None = field(default=None, init=False, repr=False)  # φ at the current root (fast path)
-    _level_key: torch.Tensor | None = field(default=None, init=False, repr=False)  # trial tensor of the cache
-    _level_value: torch.Tensor | None = field(default=None, init=False, repr=False)
-    _q_next: torch.Tensor | None = field(default=None, init=False, repr=False)  # SARSA's Q(s', ·) this step
+    policy: TensorDictSequential
+
+    def __init__(self, cfg: ExperimentConfig) -> None:
+        self.cfg = cfg
 
     @property
-    def chooses_next_action_first(self) -> bool:
-        """SARSA picks ``a'`` at ``s'`` before its update (on-policy target); CACLA after."""
-        return self.cfg.algorithm == "sarsa"
+    @abstractmethod
+    def feature_network(self) -> RBFNetwork:
+        """The network whose ``φ`` the step carries from one state to the next."""
 
-    def _level(self, trial: torch.Tensor) -> torch.Tensor:
-        """Each lane's σ (CACLA) or ε (SARSA) for its own trial index, ``(N, 1)``.
+    def features(self, obs: torch.Tensor) -> torch.Tensor:
+        """``φ(obs)`` of :attr:`feature_network`, ``(N, U)``."""
+        return self.feature_network.features(obs)
 
-        The loop replaces ``trial`` by a new tensor whenever a lane finishes a trial, so the
-        levels are recomputed only then (the same numbers, without six ops on every step).
-        """
-        if trial is self._level_key:
-            return self._level_value
-        c, n = self.cfg, self.cfg.trials
-        if c.algorithm == "cacla":
-            level = schedule(c.cacla.sigma_start, c.cacla.sigma_end, trial, n).unsqueeze(-1)
-        else:
-            level = schedule(c.sarsa.epsilon_start, c.sarsa.epsilon_end, trial, n).unsqueeze(-1)
-        self._level_key, self._level_value = trial, level
-        return level
+    def level(self, trial: torch.Tensor) -> torch.Tensor:
+        """Each lane's exploration level (σ or ε) for its own trial index, ``(N, 1)``."""
+        start, end = self._level_range
+        return schedule(start, end, trial, self.cfg.trials).unsqueeze(-1)
 
-    def set_exploration(self, td: TensorDictBase, trial: torch.Tensor) -> None:
-        """Write each lane's σ (CACLA) or ε (SARSA) for its own trial index."""
-        key = "exploration_sigma" if self.cfg.algorithm == "cacla" else "exploration_epsilon"
-        td.set(key, self._level(trial))
+    @property
+    @abstractmethod
+    def _level_range(self) -> tuple[float, float]: ...
 
-    def act(self, td: TensorDictBase, trial: torch.Tensor) -> TensorDictBase:
-        """Exploratory action for every lane (``td["action"]``) through the policy module."""
-        self.set_exploration(td, trial)
-        with torch.no_grad():
-            return self.policy(td)
+    @abstractmethod
+    def draws(self, like: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """The random numbers of one action per lane (``like``: any ``(N, …)`` float tensor)."""
 
-    # ---- what the training loop calls ------------------------------------------------------
-    def _features(self, obs: torch.Tensor) -> torch.Tensor:
-        net = self.networks["qvalue"] if self.chooses_next_action_first else self.networks["critic"]
-        return net.features(obs)
+    @abstractmethod
+    def act(self, obs: torch.Tensor, phi: torch.Tensor, level: torch.Tensor,
+            draws: tuple[torch.Tensor, ...]) -> torch.Tensor:
+        """The exploratory action per lane at ``obs`` (``phi = features(obs)``) from ``draws``."""
 
-    @torch.no_grad()
-    def _action_from(self, obs: torch.Tensor, phi: torch.Tensor, trial: torch.Tensor,
-                     keep_values: bool = False) -> torch.Tensor:
-        if self.chooses_next_action_first:
-            q = self.networks["qvalue"].readout(phi)
-            if keep_values:  # Q(s', ·) before the update: SARSA's target reuses it
-                self._q_next = q
-            return self.exploration.select(q, self._level(trial))
-        actor = self.networks["actor"]
-        phi_a = phi if self.loss.shares_features else actor.features(obs)
-        return self.exploration.sample(actor.readout(phi_a), self._level(trial))
-
-    def start(self, root: TensorDictBase, trial: torch.Tensor) -> TensorDictBase:
-        """The first action of every lane at a freshly reset ``root``."""
-        if not self.fast:
-            return self.act(root, trial)
-        obs = root.get("observation")
-        self._phi = self._features(obs)
-        return root.set("action", self._action_from(obs, self._phi, trial))
-
-    def learn(self, td: TensorDictBase, trial: torch.Tensor) -> torch.Tensor:
-        """After ``env.step``: SARSA's ``a'`` at ``s'`` (into ``td["next"]``), then one SGD step.
-
-        Returns ``δ``.
-        """
-        nxt = td.get("next")
-        if not self.fast:
-            if self.chooses_next_action_first:
-                self.act(nxt, trial)
-            return self.update(td)
-        obs = nxt.get("observation")
-        phi_next = self._features(obs)
-        if self.chooses_next_action_first:
-            nxt.set("action", self._action_from(obs, phi_next, trial, keep_values=True))
-        features = (self._phi, phi_next)
-        self._phi = phi_next
-        next_values, self._q_next = self._q_next, None
-        return self.update(td, features=features, next_values=next_values)
-
-    def proceed(self, root: TensorDictBase, trial: torch.Tensor, done: torch.Tensor | None) -> TensorDictBase:
-        """The action at the next ``root``; ``done`` marks lanes just reset (``None``: none).
-
-        SARSA keeps the ``a'`` it chose at ``s'`` for lanes that go on; CACLA acts anew.
-        """
-        if done is None and self.chooses_next_action_first:
-            return root
-        # SARSA draws here only because some lane was reset; in a shared env (LaneGenerators)
-        # only the blocks with a reset lane draw, as each would alone
+    @contextlib.contextmanager
+    def drawing_for(self, lanes: torch.Tensor):
+        """Draws made inside come only from the blocks of lanes with a ``True`` lane (several
+        experiments as lanes of one env: each block draws as it would alone)."""
         gen = self.exploration.generator
-        draws = (gen.only_blocks_with(done) if isinstance(gen, LaneGenerators) and done is not None
-                 and self.chooses_next_action_first else contextlib.nullcontext())
-        if not self.fast:
-            kept = root.get("action", None)
-            with draws:
-                fresh = self.act(root, trial).get("action")
-            if done is not None and self.chooses_next_action_first and kept is not None:
-                root.set("action", torch.where(_lanes_mask(done, fresh), fresh, kept))
-            return root
-        obs = root.get("observation")
-        if done is not None:
-            self._phi = self._features(obs)
-        with draws:
-            fresh = self._action_from(obs, self._phi, trial)
-        if done is not None and self.chooses_next_action_first:
-            fresh = torch.where(_lanes_mask(done, fresh), fresh, root.get("action"))
-        return root.set("action", fresh)
+        with gen.only_blocks_with(lanes) if isinstance(gen, LaneGenerators) else contextlib.nullcontext():
+            yield
 
     @torch.no_grad()
     def take_lanes(self, other: Agent, lanes: torch.Tensor) -> None:
-        """Continue ``other``'s runs ``lanes`` (its weights and cached ``φ``) in this agent."""
+        """Continue ``other``'s runs ``lanes`` (their weights) in this agent."""
         for name, net in self.networks.items():
             net.weight.copy_(other.networks[name].weight[lanes])
-        self._phi = None if other._phi is None else other._phi[lanes]
-
-    def resume(self, root: TensorDictBase) -> None:
-        """Rebuild the cached ``φ`` after loading a checkpoint (bitwise what it was)."""
-        if self.fast:
-            self._phi = self._features(root.get("observation"))
-
-    def update(self, td: TensorDictBase, features: tuple[torch.Tensor, torch.Tensor] | None = None,
-               next_values: torch.Tensor | None = None) -> torch.Tensor:
-        """One online SGD step through the loss module's closed form; returns ``δ``."""
-        if self.cfg.algorithm == "cacla":
-            return self.loss.sgd_step(td, self.cfg.cacla.alpha_critic, self.cfg.cacla.alpha_actor, features=features)
-        return self.loss.sgd_step(td, self.cfg.sarsa.alpha, features=features, next_values=next_values)
 
 
-def _lanes_mask(done: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
-    return done.reshape(done.shape + (1,) * (like.ndim - done.ndim))
+class CaclaAgent(Agent):
+    """CACLA (paper eq. 4–9): Gaussian exploration around the actor; critic and actor updated
+    after every step, the next action drawn afterwards (with the updated actor)."""
 
+    chooses_next_action_first = False
 
-def build_agent(cfg: ExperimentConfig, system: ControlAffineSystem, generator: torch.Generator,
-                device, *, fast: bool = True) -> Agent:
-    """Networks with one weight set per run (lane), the exploration policy and the loss."""
-    lanes = cfg.runs
-    if cfg.algorithm == "cacla":
+    def __init__(self, cfg: ExperimentConfig, system: ControlAffineSystem, generator, device) -> None:
+        super().__init__(cfg)
+        lanes = cfg.runs
         actor = make_rbf(system, cfg, outputs=1, lanes=lanes, init=0.0, device=device)
         _flat_start(actor, system, cfg.cacla.actor_init * system.param_unit, device)
         critic = make_rbf(system, cfg, outputs=1, lanes=lanes, init=0.0, device=device)
         actor_m = TensorDictModule(actor, ["observation"], ["param_mean"])
         critic_m = TensorDictModule(critic, ["observation"], ["state_value"])
-        loss = CACLALoss(actor_m, critic_m, gamma=cfg.gamma)
-        if cfg.cacla.actor_target == "applied":
-            loss.set_keys(action=("next", "applied_param"))
-        noise = GaussianNoise(generator=generator)
-        policy = TensorDictSequential(actor_m, noise)
-        return Agent(cfg, policy, loss, {"actor": actor, "critic": critic}, noise, fast=fast)
-    k = len(cfg.sarsa.values)
-    q = make_rbf(system, cfg, outputs=k, lanes=lanes, init=0.0, device=device)
-    if cfg.sarsa.q_init != 0.0:
-        _flat_start(q, system, cfg.sarsa.q_init, device)
-    q_m = TensorDictModule(q, ["observation"], ["action_value"])
-    loss = SARSALoss(q_m, gamma=cfg.gamma)
-    greedy = EpsilonGreedy(generator=generator, tie_break=cfg.sarsa.tie_break)
-    policy = TensorDictSequential(q_m, greedy)
-    return Agent(cfg, policy, loss, {"qvalue": q}, greedy, fast=fast)
+        self.loss = CACLALoss(actor_m, critic_m, gamma=cfg.gamma)
+        #: the actor moves toward the applied w (after the safety mapping) or the raw action
+        self.target_is_applied = cfg.cacla.actor_target == "applied"
+        if self.target_is_applied:
+            self.loss.set_keys(action=("next", "applied_param"))
+        self.exploration = GaussianNoise(generator=generator)
+        self.policy = TensorDictSequential(actor_m, self.exploration)
+        self.networks = {"actor": actor, "critic": critic}
+
+    @property
+    def feature_network(self) -> RBFNetwork:
+        return self.networks["critic"]
+
+    @property
+    def _level_range(self) -> tuple[float, float]:
+        return self.cfg.cacla.sigma_start, self.cfg.cacla.sigma_end
+
+    def _actor_features(self, obs: torch.Tensor, phi: torch.Tensor) -> torch.Tensor:
+        return phi if self.loss.shares_features else self.networks["actor"].features(obs)
+
+    def draws(self, like: torch.Tensor) -> tuple[torch.Tensor]:
+        return (self.exploration.draw(like[..., :1]),)
+
+    def act(self, obs, phi, level, draws):
+        mean = self.networks["actor"].readout(self._actor_features(obs, phi))
+        return self.exploration.perturb(mean, level, draws[0])
+
+    def learn(self, obs, phi, obs_next, phi_next, reward, terminated, action, applied, learn) -> torch.Tensor:
+        """One CACLA update from the transition; returns ``δ``."""
+        c = self.cfg.cacla
+        target = applied if self.target_is_applied else action
+        return self.loss.update(phi, self._actor_features(obs, phi), phi_next, reward, terminated, target, learn,
+                                c.alpha_critic, c.alpha_actor)
+
+
+class SarsaAgent(Agent):
+    """SARSA (paper eq. 3) over a list of parameter values: ε-greedy on ``Q``; the next action
+    ``a'`` is chosen at ``s'`` before the update (it is the on-policy target) and then taken."""
+
+    chooses_next_action_first = True
+
+    def __init__(self, cfg: ExperimentConfig, system: ControlAffineSystem, generator, device) -> None:
+        super().__init__(cfg)
+        q = make_rbf(system, cfg, outputs=len(cfg.sarsa.values), lanes=cfg.runs, init=0.0, device=device)
+        if cfg.sarsa.q_init != 0.0:
+            _flat_start(q, system, cfg.sarsa.q_init, device)
+        q_m = TensorDictModule(q, ["observation"], ["action_value"])
+        self.loss = SARSALoss(q_m, gamma=cfg.gamma)
+        self.exploration = EpsilonGreedy(generator=generator, tie_break=cfg.sarsa.tie_break)
+        self.policy = TensorDictSequential(q_m, self.exploration)
+        self.networks = {"qvalue": q}
+
+    @property
+    def feature_network(self) -> RBFNetwork:
+        return self.networks["qvalue"]
+
+    @property
+    def _level_range(self) -> tuple[float, float]:
+        return self.cfg.sarsa.epsilon_start, self.cfg.sarsa.epsilon_end
+
+    def draws(self, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        k = len(self.cfg.sarsa.values)
+        return self.exploration.draw(like[..., :1].expand(*like.shape[:-1], k))
+
+    def values(self, phi: torch.Tensor) -> torch.Tensor:
+        """``Q(s, ·)`` from ``φ(s)``, ``(N, K)``."""
+        return self.networks["qvalue"].readout(phi)
+
+    def act(self, obs, phi, level, draws):
+        return self.exploration.choose(self.values(phi), level, *draws)
+
+    def learn(self, phi, next_values, action, next_action, reward, terminated, learn) -> torch.Tensor:
+        """One SARSA update toward ``Q(s', a')`` (``next_values``: ``Q(s', ·)`` before it); returns ``δ``."""
+        return self.loss.update(phi, next_values, action, next_action, reward, terminated, learn, self.cfg.sarsa.alpha)
+
+
+def build_agent(cfg: ExperimentConfig, system: ControlAffineSystem, generator, device) -> Agent:
+    """The agent of ``cfg.algorithm`` with one weight set per run (lane)."""
+    return (CaclaAgent if cfg.algorithm == "cacla" else SarsaAgent)(cfg, system, generator, device)
 
 
 def _grid_states(system: ControlAffineSystem, device, points: int = 4096) -> torch.Tensor:

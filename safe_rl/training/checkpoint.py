@@ -37,9 +37,11 @@ def content_digest(payload) -> str:
             for item in obj:
                 walk(item)
         elif isinstance(obj, torch.Tensor):
-            t = obj.detach().cpu().contiguous()
+            t = obj.detach().cpu()
             h.update(f"t{t.dtype}{tuple(t.shape)}".encode())
-            h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
+            # a fresh dense copy: (a size-1 dimension may keep any stride, which view() refuses)
+            flat = torch.empty(t.numel(), dtype=t.dtype).copy_(t.reshape(-1))
+            h.update(flat.view(torch.uint8).numpy().tobytes())
         else:
             h.update(b"v" + repr(obj).encode())
 
@@ -85,7 +87,7 @@ def check_run_state(data: dict, runs: int, trials: int, max_steps: int, accumula
     """
     from safe_rl.training.records import TrialRecords
 
-    missing = {"root", "networks", "generator", "trial", "acc", "records", "env_steps", "next_checkpoint"} - set(data)
+    missing = {"lanes", "networks", "generator", "trial", "acc", "records", "env_steps", "next_checkpoint"} - set(data)
     if missing:
         raise CheckpointError(f"checkpoint lacks {sorted(missing)}")
     trial = data["trial"]

@@ -94,6 +94,10 @@ class ExperimentConfig:
     seed: int = 0
     paper_end_time: float | None = None  # the paper's Table 1 value, for the report
     checkpoint_every: int = 50  # trials (of the slowest lane) between checkpoints
+    #: run each training step as one torch.compile graph (the first step of each lane count
+    #: compiles, 20-40 s cold, a few seconds from the cache); the numbers are those of the eager
+    #: step up to floating-point rounding. An adaptive dopri5 interval keeps the step eager.
+    compile: bool = False
     integrator: IntegratorConfig = field(
         default_factory=lambda: IntegratorConfig(method="rk4", compile=True, native=True))
     rbf: RBFConfig = field(default_factory=RBFConfig)
@@ -136,8 +140,9 @@ class ExperimentConfig:
     def quick(self, runs: int = 2, trials: int = 5) -> ExperimentConfig:
         """A few runs × a few trials of the same experiment (smoke tests).
 
-        It integrates with the native RK4 and compiles nothing (the eager dopri5 where the
-        system has no native closed loop: the cheapest choice when nothing is compiled).
+        It integrates with the native RK4 and compiles nothing, neither the step nor the interval
+        (the eager dopri5 where the system has no native closed loop: the cheapest choice when
+        nothing is compiled).
         """
         from safe_rl.systems.registry import make_system
 
@@ -146,7 +151,8 @@ class ExperimentConfig:
                                        compile=False, native=True) if has_native
                       else IntegratorConfig(method="dopri5", compile=False))
         return dataclasses.replace(self, runs=min(self.runs, runs), trials=trials,
-                                   checkpoint_every=min(self.checkpoint_every, 2), integrator=integrator)
+                                   checkpoint_every=min(self.checkpoint_every, 2), integrator=integrator,
+                                   compile=False)
 
 
 @dataclass

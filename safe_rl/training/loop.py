@@ -20,10 +20,8 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Callable, Sequence
 
 import torch
-from tensordict import TensorDict
 
 from safe_rl.envs.factory import make_env
-from safe_rl.envs.lean_step import LeanStep
 from safe_rl.errors import NonFiniteStateError
 from safe_rl.modules.exploration import LaneGenerators
 from safe_rl.training.agents import Agent, build_agent
@@ -31,13 +29,14 @@ from safe_rl.training.checkpoint import CheckpointError, check_run_state, load_c
 from safe_rl.training.config import ExperimentConfig
 from safe_rl.training.lane_groups import lane_slices, merged_config
 from safe_rl.training.records import TrialRecords
+from safe_rl.training.step import ACCUMULATORS, LaneState, StepOutcome, TrainingStep
 
 if TYPE_CHECKING:
     from torchrl.record.loggers import Logger
 
 log = logging.getLogger(__name__)
 
-ACCUMULATORS = ("ret", "violations", "corrections", "w_sum", "steps")
+STEPS = ACCUMULATORS.index("steps")
 
 
 @dataclass
@@ -89,36 +88,35 @@ class _Run:
     independent of the other lanes, so this changes no result (tested).
     """
 
-    def __init__(self, cfg: ExperimentConfig | Sequence[ExperimentConfig], device, fast: bool = True,
-                 logger=None) -> None:
+    def __init__(self, cfg: ExperimentConfig | Sequence[ExperimentConfig], device, logger=None) -> None:
         self.logger = logger  # a torchrl.record.loggers.Logger, or None
         self.all_blocks = [cfg] if isinstance(cfg, ExperimentConfig) else list(cfg)
         self.device = torch.device(device)
-        self.fast = fast
         self.finished: dict[str, TrialRecords] = {}  # blocks done and dropped from the env
         self._generators = {b.name: torch.Generator(device=self.device).manual_seed(b.seed) for b in self.all_blocks}
         self._build(self.all_blocks)
-        cfg, n = self.cfg, self.cfg.runs
-        self.trial = torch.zeros(n, dtype=torch.int64, device=self.device)
-        self.acc = {k: torch.zeros(n, dtype=torch.float64, device=self.device) for k in ACCUMULATORS}
-        self.records = TrialRecords.empty(n, cfg.trials, self.env.base_env.max_steps, self.device)
+        cfg = self.cfg
+        self.records = TrialRecords.empty(cfg.runs, cfg.trials, self.env.base_env.max_steps, self.device)
         self.env_steps = 0
         self.next_checkpoint = cfg.checkpoint_every
+        self.lanes = self.step_fn.start()
         self._trials_updated()
-        self.root = self.agent.start(self.env.reset(), self.trial)
 
     def _build(self, blocks: list[ExperimentConfig]) -> None:
-        """Env, generator(s) and agent for ``blocks`` (fresh weights)."""
+        """Env, generator(s), agent and step for ``blocks`` (fresh weights)."""
         self.blocks = list(blocks)
         self.cfg = merged_config(self.blocks)
         self.env = make_training_env(self.blocks, self.device)
         self.system = self.env.base_env.system
-        # the fast path steps through LeanStep (bitwise env.step, tested) where the env allows
-        self._lean = LeanStep.for_env(self.env) if self.fast else None
-        self._env_step = self._lean or self.env.step
         gens = [self._generators[b.name] for b in self.blocks]
         self.generator = gens[0] if len(gens) == 1 else LaneGenerators(gens, [b.runs for b in self.blocks])
-        self.agent: Agent = build_agent(self.cfg, self.system, self.generator, self.device, fast=self.fast)
+        self.agent: Agent = build_agent(self.cfg, self.system, self.generator, self.device)
+        self.step_fn = TrainingStep(self.env, self.agent, self.cfg.trials, compile=self.cfg.compile)
+
+    @property
+    def trial(self) -> torch.Tensor:
+        """Trials finished by each live lane."""
+        return self.lanes.trial
 
     # ---- blocks ----------------------------------------------------------------------------------
     def trials_done(self) -> int:
@@ -139,12 +137,10 @@ class _Run:
                 self.finished[b.name] = self.records.lanes(lanes)
         keep = torch.cat([torch.arange(lanes.start, lanes.stop, device=self.device)
                           for b, lanes in zip(self.blocks, slices) if b.name not in done])
-        old_agent, old_root = self.agent, self.root
+        old_agent = self.agent
         self._build([b for b in self.blocks if b.name not in done])
         self.agent.take_lanes(old_agent, keep)
-        self.root = old_root[keep]
-        self.trial = self.trial[keep]
-        self.acc = {k: v[keep] for k, v in self.acc.items()}
+        self.lanes = LaneState(*(v[keep] for v in self.lanes))
         self.records = TrialRecords.from_dict({k: v[keep] for k, v in self.records.as_dict().items()})
         self._trials_updated()
         return True
@@ -157,71 +153,47 @@ class _Run:
 
     def _trials_updated(self) -> None:
         """Refresh what depends only on the trial counters (they change when trials end)."""
-        self.learning = self.trial < self.cfg.trials
-        self._learn_column = self.learning.unsqueeze(-1)
-        self.all_done = not bool(self.learning.any())
+        self.all_done = not bool((self.trial < self.cfg.trials).any())
         self._any_in_last_trial = bool((self.trial == self.cfg.trials - 1).any())
         self.trials_changed = True  # for the loop: progress, dropping blocks, checkpoints
 
     # ---- one step ---------------------------------------------------------------------------
     def step(self) -> None:
-        cfg, agent = self.cfg, self.agent
-        td = self._env_step(self.root)
-        nxt = td.get("next")
-        learning = self.learning
-        td.set("learn", self._learn_column)
-        agent.learn(td, self.trial)  # SARSA: a' at s' first (its on-policy target); then the update
-        done = nxt.get("done").squeeze(-1)
-        any_done = bool(done.any())
-        self._account(nxt, learning, done, any_done)
+        before = self.lanes
+        self.lanes, out = self.step_fn(before)
         self.env_steps += 1
-        root = nxt.exclude("reward", "done", "terminated", "truncated")
-        if any_done:
-            if self._lean is not None:
-                root = self._lean.reset(root, done)
-            else:
-                root = self.env.reset(root.set("_reset", done.unsqueeze(-1)))
-        self.root = agent.proceed(root, self.trial, done if any_done else None)
-
-    def _account(self, nxt: TensorDict, learning: torch.Tensor, done: torch.Tensor, any_done: bool) -> None:
-        acc, rec, n = self.acc, self.records, self.cfg.runs
-        applied = nxt.get("applied_param").squeeze(-1)
         if self._any_in_last_trial:  # (a Python flag: no device sync on most steps)
-            last = self.trial == self.cfg.trials - 1
-            col = acc["steps"].long().clamp_max(rec.last_trial_w.shape[1] - 1)
-            lanes = torch.arange(n, device=self.device)
-            rec.last_trial_w[lanes[last], col[last]] = applied[last]
-        acc["ret"] += nxt.get("reward").squeeze(-1)
-        violation = nxt.get("lyapunov_violation").squeeze(-1)
-        if bool(violation.any()):  # (one sync per step; a NaN state would make every later step unsafe)
-            self._stop_if_not_finite(nxt)
-        acc["violations"] += violation  # bool into float64: +0 or +1
-        acc["corrections"] += nxt.get("action_corrected").squeeze(-1)
-        acc["w_sum"] += applied
-        acc["steps"] += 1
-        if not any_done:
-            return
-        ended = done & learning
-        any_ended = bool(ended.any())
-        if any_ended:
-            lanes = torch.arange(n, device=self.device)[ended]
-            col = self.trial[ended]
-            term = nxt.get("terminated").squeeze(-1)[ended]
-            t_end = nxt.get("time").squeeze(-1)[ended]
-            rec.end_time[lanes, col] = torch.where(term, t_end, torch.full_like(t_end, float("nan")))
-            rec.ret[lanes, col] = acc["ret"][ended]
-            rec.mean_w[lanes, col] = acc["w_sum"][ended] / acc["steps"][ended]
-            rec.steps[lanes, col] = acc["steps"][ended].long()
-            rec.violations[lanes, col] = acc["violations"][ended].long()
-            rec.corrections[lanes, col] = acc["corrections"][ended].long()
-            rec.truncated[lanes, col] = ~term
-            if self.logger is not None:
-                self._log_trials(lanes, col)
-        for v in acc.values():
-            v[done] = 0.0
-        if any_ended:
-            self.trial = torch.where(ended, self.trial + 1, self.trial)
+            self._record_last_trial(before.trial, out)
+        if bool(out.violation.any()):  # (a NaN state would make every later step unsafe)
+            self._stop_if_not_finite(out, before)
+        if bool(out.ended.any()):
+            self._record_trials(before.trial, out)
             self._trials_updated()
+
+    def _record_last_trial(self, trial: torch.Tensor, out: StepOutcome) -> None:
+        """Each decision's applied ``w`` in a lane's last trial (Figure 4)."""
+        rec = self.records
+        last = trial == self.cfg.trials - 1
+        col = (out.totals[:, STEPS] - 1).long().clamp_max(rec.last_trial_w.shape[1] - 1)
+        lanes = torch.arange(trial.shape[0], device=self.device)
+        rec.last_trial_w[lanes[last], col[last]] = out.applied[last]
+
+    def _record_trials(self, trial: torch.Tensor, out: StepOutcome) -> None:
+        """The records of the trials that ended in this step."""
+        rec, ended = self.records, out.ended
+        lanes = torch.arange(trial.shape[0], device=self.device)[ended]
+        col = trial[ended]
+        term = out.terminated[ended]
+        totals = out.totals[ended]
+        rec.end_time[lanes, col] = torch.where(term, out.time[ended], torch.full_like(totals[:, 0], float("nan")))
+        rec.ret[lanes, col] = totals[:, ACCUMULATORS.index("ret")]
+        rec.mean_w[lanes, col] = totals[:, ACCUMULATORS.index("w_sum")] / totals[:, STEPS]
+        rec.steps[lanes, col] = totals[:, STEPS].long()
+        rec.violations[lanes, col] = totals[:, ACCUMULATORS.index("violations")].long()
+        rec.corrections[lanes, col] = totals[:, ACCUMULATORS.index("corrections")].long()
+        rec.truncated[lanes, col] = ~term
+        if self.logger is not None:
+            self._log_trials(lanes, col)
 
     def _log_trials(self, lanes: torch.Tensor, trials: torch.Tensor) -> None:
         """Each finished trial's scalars, as ``run<lane>/<field>`` at step = trial index (from 1)."""
@@ -230,16 +202,14 @@ class _Run:
             for field in ("end_time", "ret", "mean_w", "steps", "violations", "corrections"):
                 self.logger.log_scalar(f"run{lane}/{field}", float(getattr(rec, field)[lane, trial]), step=trial + 1)
 
-    def _stop_if_not_finite(self, nxt: TensorDict) -> None:
+    def _stop_if_not_finite(self, out: StepOutcome, before: LaneState) -> None:
         """Raise :class:`NonFiniteStateError` naming the first lane whose state or ``L`` is not finite."""
-        bad = ~(torch.isfinite(nxt.get("observation")).all(-1) & torch.isfinite(nxt.get("lyapunov")).squeeze(-1)
-                & torch.isfinite(nxt.get("applied_param")).squeeze(-1))
-        if bool(bad.any()):
-            lane = int(bad.nonzero()[0, 0])
+        if bool(out.not_finite.any()):
+            lane = int(out.not_finite.nonzero()[0, 0])
             raise NonFiniteStateError(
                 f"training stopped: lane {lane} (run {lane}) reached a non-finite state or Lyapunov value at step "
-                f"{int(self.acc['steps'][lane]) + 1} of trial {int(self.trial[lane]) + 1} (batched step "
-                f"{self.env_steps + 1}); nothing about it can be certified safe")
+                f"{int(before.acc[lane, STEPS]) + 1} of trial {int(before.trial[lane]) + 1} (batched step "
+                f"{self.env_steps}); nothing about it can be certified safe")
 
     # ---- checkpoints --------------------------------------------------------------------------
     @property
@@ -247,12 +217,15 @@ class _Run:
         return fingerprint(self.all_blocks[0] if len(self.all_blocks) == 1 else self.all_blocks)
 
     def state(self) -> dict:
+        lanes = self.lanes
         state = {
             "fingerprint": self.fingerprint,
-            "root": self.root.to_dict(),
+            "lanes": {"x": lanes.x.contiguous(), "t": lanes.t.contiguous(), "action": lanes.action.contiguous(),
+                      "phi": lanes.phi.contiguous()},
             "networks": {k: v.state_dict() for k, v in self.agent.networks.items()},
             "generator": self.generator.get_state(),
-            "trial": self.trial, "acc": self.acc, "records": self.records.as_dict(),
+            "trial": lanes.trial, "acc": {k: v.clone() for k, v in zip(ACCUMULATORS, lanes.acc.unbind(-1))},
+            "records": self.records.as_dict(),
             "env_steps": self.env_steps, "next_checkpoint": self.next_checkpoint,
         }
         if self.finished:
@@ -269,25 +242,30 @@ class _Run:
                              for k, r in finished.items()}
             self._build([b for b in self.all_blocks if b.name not in finished])
         check_run_state(data, self.cfg.runs, self.cfg.trials, self.env.base_env.max_steps, ACCUMULATORS)
+        fresh = self.step_fn.start()  # shapes and dtypes the saved lanes must have
+        saved = data["lanes"]
+        for name in ("x", "t", "action", "phi"):
+            like, got = getattr(fresh, name), saved.get(name) if isinstance(saved, dict) else None
+            if not (isinstance(got, torch.Tensor) and got.shape == like.shape and got.dtype == like.dtype):
+                raise CheckpointError(f"checkpoint's lanes.{name} is not {like.dtype} of shape {tuple(like.shape)}")
         try:
-            self.root = TensorDict(data["root"], batch_size=self.env.batch_size, device=self.device)
             for k, net in self.agent.networks.items():
                 net.load_state_dict(data["networks"][k])
             self.generator.set_state(data["generator"])
         except (RuntimeError, KeyError, TypeError, ValueError) as err:
             raise CheckpointError(f"checkpoint does not fit this experiment ({str(err).splitlines()[0]})") from None
-        self.trial = data["trial"].to(self.device)
-        self.acc = {k: v.to(self.device) for k, v in data["acc"].items()}
+        acc = torch.stack([data["acc"][k].to(self.device, torch.float64) for k in ACCUMULATORS], -1)
+        self.lanes = LaneState(*(saved[k].to(self.device) for k in ("x", "t", "action", "phi")),
+                               data["trial"].to(self.device), acc)
         self.records = TrialRecords.from_dict({k: v.to(self.device) for k, v in data["records"].items()})
         self.env_steps = int(data["env_steps"])
         self.next_checkpoint = int(data["next_checkpoint"])
         self._trials_updated()
-        self.agent.resume(self.root)
 
 
 def train(cfg: ExperimentConfig, *, device: str | torch.device = "cpu", checkpoint: str | Path | None = None,
           resume: bool = False, progress: bool | Callable[[int, int], None] = True,
-          max_env_steps: int | None = None, fast: bool = True, logger: Logger | None = None) -> TrainResult:
+          max_env_steps: int | None = None, logger: Logger | None = None) -> TrainResult:
     """Train ``cfg.runs`` independent runs of ``cfg`` for ``cfg.trials`` trials each.
 
     Args:
@@ -297,10 +275,6 @@ def train(cfg: ExperimentConfig, *, device: str | torch.device = "cpu", checkpoi
         resume: continue from ``checkpoint`` (it must exist and match ``cfg``).
         progress: show a tqdm bar (trials/s, ETA) on stderr, or a callback ``(done, total)``.
         max_env_steps: stop early after this many batched steps (for tests of resuming).
-        fast: the agent computes ``φ(s')`` once per step and reuses it for the action, the
-            update and the next step (see :class:`~safe_rl.training.agents.Agent`);
-            ``False`` runs every action through the policy modules and lets the loss compute
-            its own features. Both give bitwise the same records (tested).
         logger: a TorchRL logger (``torchrl.record.loggers.CSVLogger``, ``TensorboardLogger``,
             ...): every finished trial's end-time, return, mean ``w``, steps, violations and
             corrections as ``run<i>/<field>`` scalars at step = the trial's number.
@@ -314,13 +288,13 @@ def train(cfg: ExperimentConfig, *, device: str | torch.device = "cpu", checkpoi
         torch.Size([2, 2])
     """
     return train_lanes([cfg], device=device, checkpoint=checkpoint, resume=resume, progress=progress,
-                       max_env_steps=max_env_steps, fast=fast, logger=logger)[0]
+                       max_env_steps=max_env_steps, logger=logger)[0]
 
 
 def train_lanes(configs: Sequence[ExperimentConfig], *, device: str | torch.device = "cpu",
                 checkpoint: str | Path | None = None, resume: bool = False,
                 progress: bool | Callable[[int, int], None] = True, max_env_steps: int | None = None,
-                fast: bool = True, logger: Logger | None = None) -> list[TrainResult]:
+                logger: Logger | None = None) -> list[TrainResult]:
     """Train several lane-compatible experiments as blocks of lanes of one env.
 
     Each experiment keeps its own seed and random stream, so its records equal those of
@@ -340,7 +314,7 @@ def train_lanes(configs: Sequence[ExperimentConfig], *, device: str | torch.devi
     for c in blocks:
         c.validate()
     start = time.perf_counter()
-    run = _Run(blocks, device, fast=fast, logger=logger)
+    run = _Run(blocks, device, logger=logger)
     cfg = run.cfg
     if resume:
         if checkpoint is None:

@@ -1,0 +1,187 @@
+"""One batched training step on plain tensors: act → constrained env step → learn → bookkeeping → reset.
+
+A step owns no arithmetic of its own: the transition is the env's
+(:class:`~safe_rl.envs.tensor_step.ConstrainedStep`: the transforms' and the env's tensor
+methods, in TorchRL's order), the update is the loss module's ``update`` (through the agent),
+the reset is the env's ``reset_tensors``, the next action the exploration module's. What the
+step adds is the order and the per-trial running totals.
+
+Every random number is drawn eagerly, before the step, from the experiment's generator
+(:meth:`~safe_rl.training.agents.Agent.draws`), so the step itself is a pure function of
+tensors. With ``compile=True`` it runs as one ``torch.compile`` graph: the native RK4 interval
+is a custom operator inside it, a torch RK4 interval is traced into it, so a system written
+only in torch gets the same single graph. An adaptive dopri5 interval has data-dependent
+control flow and runs the step eagerly (stated once in the log and in :attr:`TrainingStep.mode`).
+"""
+
+from __future__ import annotations
+
+import logging
+import types
+from typing import NamedTuple
+
+import torch
+
+from safe_rl.envs.tensor_step import ConstrainedStep
+from safe_rl.training.agents import Agent
+
+log = logging.getLogger(__name__)
+
+#: inductor options of the compiled step: a buffer read more than once (the features ``φ``) is
+#: computed once rather than inlined into each reader, and the fixed shapes are not re-asserted
+#: on every call (together about a fifth of a 20-lane step, measured)
+COMPILE_OPTIONS = {"realize_reads_threshold": 1, "size_asserts": False}
+
+#: the running totals of each lane's current trial, as the columns of ``LaneState.acc``
+ACCUMULATORS = ("ret", "violations", "corrections", "w_sum", "steps")
+
+
+class LaneState(NamedTuple):
+    """What the lanes carry from one step to the next (all tensors, lanes first)."""
+
+    x: torch.Tensor  # (N, n) state
+    t: torch.Tensor  # (N, 1) time since the lane's reset
+    action: torch.Tensor  # (N, 1) parameter (CACLA) or (N,) index (SARSA) to take at x
+    phi: torch.Tensor  # (N, U) the agent's features of x
+    trial: torch.Tensor  # (N,) int64 trials finished
+    acc: torch.Tensor  # (N, 5) float64 running totals of the current trial (ACCUMULATORS)
+
+
+class StepOutcome(NamedTuple):
+    """What the loop needs from a step to keep its records."""
+
+    totals: torch.Tensor  # (N, 5) the running totals including this step (before the reset)
+    done: torch.Tensor  # (N,) the trial ended (goal or step limit)
+    ended: torch.Tensor  # (N,) done and the lane was still learning: a trial to record
+    terminated: torch.Tensor  # (N,) entered the goal
+    time: torch.Tensor  # (N,) the trial's time after this step (its end-time where terminated)
+    applied: torch.Tensor  # (N,) the applied parameter
+    violation: torch.Tensor  # (N,) the audit flagged the step
+    not_finite: torch.Tensor  # (N,) the state, L or the applied parameter is not finite
+
+
+def _compiled(method):
+    """``torch.compile`` of a bound method with a cache of its own and tensor guards only.
+
+    Dynamo keys its cache on the code object; a private copy of the code gives this instance
+    its own cache, so nothing compiled for another step (another config, lane count or
+    system) can be reused here. Within the instance only the tensors' shapes, dtypes and
+    strides can change, so only they are guarded (checking every config constant on every
+    call would cost more than the arithmetic of a step).
+    """
+    fn = method.__func__
+    private = types.FunctionType(fn.__code__.replace(), fn.__globals__, fn.__name__, fn.__defaults__, fn.__closure__)
+    bound = types.MethodType(private, method.__self__)
+    return torch.compile(bound, dynamic=False, fullgraph=True,
+                         options={"guard_filter_fn": torch.compiler.keep_tensor_guards_unsafe, **COMPILE_OPTIONS})
+
+
+def any_lane(mask: torch.Tensor) -> bool:
+    """Whether any lane is set; always ``True`` while compiling (the branch is then traced
+    unconditionally, which changes no lane: the guarded code is a ``where`` on ``mask``)."""
+    return torch.compiler.is_compiling() or bool(mask.any())
+
+
+class TrainingStep:
+    """``state -> (state, outcome)`` for the lanes of one env, eager or compiled.
+
+    Args:
+        env: the experiment's constrained env (:func:`safe_rl.training.loop.make_training_env`).
+        agent: its learner.
+        trials: trials per lane; a lane stops learning after that many (it keeps stepping
+            until every lane of the env has finished).
+        compile: run the step as one ``torch.compile`` graph where the integrator allows.
+
+    Examples:
+        >>> import torch
+        >>> from safe_rl.training import ExperimentConfig
+        >>> from safe_rl.training.agents import build_agent
+        >>> from safe_rl.training.loop import make_training_env
+        >>> from safe_rl.training.step import TrainingStep
+        >>> cfg = ExperimentConfig(algorithm="cacla", runs=2, trials=3)
+        >>> env = make_training_env(cfg, "cpu")
+        >>> agent = build_agent(cfg, env.base_env.system, torch.Generator().manual_seed(0), "cpu")
+        >>> step = TrainingStep(env, agent, cfg.trials)
+        >>> state, outcome = step(step.start())
+        >>> state.t.squeeze(-1).tolist(), outcome.violation.tolist()
+        ([0.25, 0.25], [False, False])
+    """
+
+    def __init__(self, env, agent: Agent, trials: int, *, compile: bool = False) -> None:
+        self.transition = ConstrainedStep(env)
+        self.agent = agent
+        self.trials = int(trials)
+        self.device = env.device
+        backend = self.transition.base.integrator.backend
+        traceable = not backend.endswith("dopri5")
+        #: ``compiled`` or ``eager``: decided here, once
+        self.mode = "compiled" if compile and traceable else "eager"
+        if compile and not traceable:
+            log.info("training step: eager (the %s interval has data-dependent control flow)", backend)
+        self._fn = _compiled(self._step) if self.mode == "compiled" else self._step
+
+    # ---- the first action ---------------------------------------------------------------------
+    @torch.no_grad()
+    def start(self) -> LaneState:
+        """Every lane at its start state with its first action (draws from the agent's generator)."""
+        base, agent = self.transition.base, self.agent
+        n = base.batch_size[0]
+        fresh = base.reset_tensors()
+        x, t = fresh["observation"], fresh["time"]
+        trial = torch.zeros(n, dtype=torch.int64, device=self.device)
+        acc = torch.zeros(n, len(ACCUMULATORS), dtype=torch.float64, device=self.device)
+        phi = agent.features(x)
+        action = agent.act(x, phi, agent.level(trial), agent.draws(t))
+        return LaneState(x, t, action, phi, trial, acc)
+
+    # ---- one step ---------------------------------------------------------------------------
+    @torch.no_grad()
+    def __call__(self, state: LaneState) -> tuple[LaneState, StepOutcome]:
+        agent = self.agent
+        # CACLA draws the next action's noise (it acts after its update); SARSA its choice at s'
+        new, outcome = self._fn(state, agent.draws(state.t))
+        if agent.chooses_next_action_first and bool(outcome.done.any()):
+            # SARSA: lanes just reset act anew at their start state; the draws come only from
+            # the blocks that have such a lane, as each block alone would draw
+            with agent.drawing_for(outcome.done):
+                fresh = agent.act(new.x, new.phi, agent.level(new.trial), agent.draws(new.t))
+            new = new._replace(action=torch.where(outcome.done, fresh, new.action))
+        return new, outcome
+
+    def _step(self, state: LaneState, draws: tuple[torch.Tensor, ...]) -> tuple[LaneState, StepOutcome]:
+        agent = self.agent
+        x, t, action, phi, trial, acc = state
+        learning = trial < self.trials
+        learn = learning.unsqueeze(-1).to(torch.float64)
+        nxt = self.transition(x, t, action)
+        obs_next, reward, terminated = nxt["observation"], nxt["reward"], nxt["terminated"]
+        phi_next = agent.features(obs_next)
+        if agent.chooses_next_action_first:  # SARSA: a' at s' from Q before the update, then the update
+            next_values = agent.values(phi_next)
+            next_action = agent.exploration.choose(next_values, agent.level(trial), *draws)
+            agent.learn(phi, next_values, action, next_action, reward, terminated, learn)
+        else:  # CACLA: the update, then the next action from the updated actor (below)
+            agent.learn(x, phi, obs_next, phi_next, reward, terminated, action, nxt["applied_param"], learn)
+        # the trial's running totals
+        violation = nxt["lyapunov_violation"]
+        applied = nxt["applied_param"]
+        step_values = torch.cat((reward, violation.to(acc.dtype), nxt["action_corrected"].to(acc.dtype), applied,
+                                 torch.ones_like(reward)), -1)
+        totals = acc + step_values
+        done = nxt["done"].squeeze(-1)
+        ended = done & learning
+        trial_next = trial + ended.to(trial.dtype)
+        acc_next = torch.where(done.unsqueeze(-1), torch.zeros_like(totals), totals)
+        # partial reset, and the action at the next state
+        x_next, t_next = obs_next, nxt["time"]
+        phi_root = phi_next
+        if any_lane(done):
+            x_next, t_next = self.transition.reset(done, obs_next, nxt["time"])
+            phi_root = torch.where(done.unsqueeze(-1), agent.features(x_next), phi_next)
+        if not agent.chooses_next_action_first:
+            next_action = agent.act(x_next, phi_root, agent.level(trial_next), draws)
+        not_finite = ~(torch.isfinite(obs_next).all(-1) & torch.isfinite(nxt["lyapunov"]).squeeze(-1)
+                       & torch.isfinite(applied).squeeze(-1))
+        outcome = StepOutcome(totals, done, ended, terminated.squeeze(-1), nxt["time"].squeeze(-1),
+                              applied.squeeze(-1), violation.squeeze(-1), not_finite)
+        return LaneState(x_next, t_next, next_action, phi_root, trial_next, acc_next), outcome

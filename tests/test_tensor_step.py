@@ -1,0 +1,115 @@
+"""The training step's layers held to TorchRL's contract, and the compiled step to the eager one.
+
+``ConstrainedStep`` composes the env's and the transforms' tensor methods; for the same input
+it must give exactly what ``env.step`` gives (and a partial reset what ``env.reset`` with
+``_reset`` gives). The compiled training step is ``torch.compile`` of the same function: its
+records must equal the eager step's to rounding.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+import torch
+from torchrl.envs import StepCounter
+from torchrl.envs.utils import check_env_specs
+
+from safe_rl import make_env
+from safe_rl.envs.tensor_step import ConstrainedStep
+from safe_rl.integration.integrator import IntegratorConfig
+from safe_rl.training import ExperimentConfig, train
+from safe_rl.training.step import TrainingStep
+
+NATIVE = IntegratorConfig(method="rk4", native=True)
+
+
+def _actions(kind: str, n: int, gen: torch.Generator) -> torch.Tensor:
+    if kind != "continuous":  # includes out-of-range indices (mapped to NaN, then the fallback)
+        return torch.randint(-1, 4, (n,), generator=gen)
+    a = torch.rand(n, 1, generator=gen, dtype=torch.float64) * 0.6 - 0.1
+    a[0], a[1], a[2] = float("nan"), float("inf"), -1.0  # corrected, never passed on
+    return a
+
+
+@pytest.mark.parametrize("kind", ["continuous", "discrete", "per-lane table"])
+def test_constrained_step_and_reset_equal_torchrl(kind):
+    n = 6
+    values = None
+    if kind == "discrete":
+        values = [0.0225, 0.1125, 0.225]
+    elif kind == "per-lane table":
+        values = torch.linspace(0.02, 0.4, n * 3, dtype=torch.float64).reshape(n, 3)
+    env = make_env("pendulum", num_envs=n, integrator=NATIVE, discrete_values=values)
+    check_env_specs(env)
+    step = ConstrainedStep(env)
+    gen = torch.Generator().manual_seed(3)
+    root = env.reset()
+    for i in range(40):
+        root.set("action", _actions(kind, n, gen))
+        ours = step(root["observation"], root["time"], root["action"])
+        theirs = env.step(root.clone(False))["next"]
+        assert set(ours) == set(theirs.keys()) - {"step_count"}
+        for key, value in ours.items():
+            assert value.dtype == theirs[key].dtype and torch.equal(value.nan_to_num(-7), theirs[key].nan_to_num(-7)), key
+        done = torch.rand(n, generator=gen) < 0.3  # partial resets of random lanes
+        if i % 7 == 3:
+            done[:] = True
+        nxt = theirs.exclude("reward", "done", "terminated", "truncated")
+        if done.any():
+            x, t = step.reset(done, nxt["observation"], nxt["time"])
+            root = env.reset(nxt.set("_reset", done.unsqueeze(-1)))
+            assert torch.equal(x, root["observation"]) and torch.equal(t, root["time"])
+        else:
+            root = nxt
+
+
+def test_other_stacks_are_refused_with_a_clear_error():
+    for env in (make_env("pendulum", num_envs=2, action="torque", safety_filter=0.5),
+                make_env("pendulum", num_envs=2).base_env):
+        with pytest.raises(ValueError, match="ConstrainedStep needs"):
+            ConstrainedStep(env)
+    env = make_env("pendulum", num_envs=2)
+    env.append_transform(StepCounter())
+    with pytest.raises(ValueError, match="ConstrainedStep needs"):
+        ConstrainedStep(env)
+
+
+def _cfg(algorithm: str, system: str = "pendulum") -> ExperimentConfig:
+    cfg = ExperimentConfig(name=f"c-{algorithm}", algorithm=algorithm, system=system, runs=3, trials=6, seed=4)
+    if system == "pendulum":
+        cfg.integrator = IntegratorConfig(method="rk4", native=True)
+    else:  # a system written only in torch: its RK4 interval is traced into the step's graph
+        cfg.rbf.centers = [9, 9]
+        cfg.gamma = 0.9
+        cfg.integrator = IntegratorConfig(method="rk4", substeps=4, chunk=4)
+    return cfg
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("algorithm, system", [("sarsa", "pendulum"), ("cacla", "pendulum"),
+                                               ("cacla", "double_integrator")])
+def test_the_compiled_step_equals_the_eager_step(algorithm, system):
+    cfg = _cfg(algorithm, system)
+    eager = train(cfg, progress=False)
+    compiled = train(dataclasses.replace(cfg, compile=True), progress=False)
+    a, b = eager.records, compiled.records
+    for name in ("steps", "violations", "corrections", "truncated"):
+        assert torch.equal(getattr(a, name), getattr(b, name)), name
+    for name in ("end_time", "ret", "mean_w"):
+        assert torch.allclose(getattr(a, name), getattr(b, name), rtol=0, atol=1e-8, equal_nan=True), name
+    assert int(a.violations.sum()) == 0 and not a.truncated.all()
+
+
+def test_the_step_mode_is_decided_once_and_stated(caplog):
+    from safe_rl.training.agents import build_agent
+    from safe_rl.training.loop import make_training_env
+
+    cfg = _cfg("cacla")
+    cfg.integrator = IntegratorConfig(method="dopri5")
+    env = make_training_env(cfg, "cpu")
+    agent = build_agent(cfg, env.base_env.system, torch.Generator().manual_seed(0), "cpu")
+    with caplog.at_level("INFO", logger="safe_rl.training.step"):
+        step = TrainingStep(env, agent, cfg.trials, compile=True)
+    assert step.mode == "eager" and "data-dependent" in caplog.text
+    assert TrainingStep(env, agent, cfg.trials).mode == "eager"
