@@ -23,7 +23,7 @@ from safe_rl.training.lane_groups import group_configs, lane_key
 #: busy, lanes cost more (they share caches and memory bandwidth): SARSA 2 alone (20 lanes)
 #: 1.99 ms per step and SARSA 1+3+4 (60 lanes, blocks leaving at 96k and 108k steps) 467 s
 #: for 139k steps give ≈1.06 ms + 0.047 ms per lane (REPRODUCTION.md, "Cost")
-LANE_COST = 0.044
+LANE_COST = 0.076
 
 
 def expected_steps(cfg: ExperimentConfig) -> float:

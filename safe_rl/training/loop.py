@@ -164,9 +164,10 @@ class _Run:
         self.env_steps += 1
         if self._any_in_last_trial:  # (a Python flag: no device sync on most steps)
             self._record_last_trial(before.trial, out)
-        if bool(out.violation.any()):  # (a NaN state would make every later step unsafe)
+        _, any_ended, any_violation = out.flags()  # (one device sync for the three)
+        if any_violation:  # (a NaN state would make every later step unsafe)
             self._stop_if_not_finite(out, before)
-        if bool(out.ended.any()):
+        if any_ended:
             self._record_trials(before.trial, out)
             self._trials_updated()
 

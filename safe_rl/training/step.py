@@ -58,6 +58,12 @@ class StepOutcome(NamedTuple):
     applied: torch.Tensor  # (N,) the applied parameter
     violation: torch.Tensor  # (N,) the audit flagged the step
     not_finite: torch.Tensor  # (N,) the state, L or the applied parameter is not finite
+    any: torch.Tensor  # (3,) bool: any lane done, any ended, any violation (read with one sync)
+
+    def flags(self) -> tuple[bool, bool, bool]:
+        """``(any done, any ended, any violation)`` as Python bools."""
+        done, ended, violation = self.any.tolist()
+        return done, ended, violation
 
 
 def _compiled(method):
@@ -140,7 +146,7 @@ class TrainingStep:
         agent = self.agent
         # CACLA draws the next action's noise (it acts after its update); SARSA its choice at s'
         new, outcome = self._fn(state, agent.draws(state.t))
-        if agent.chooses_next_action_first and bool(outcome.done.any()):
+        if agent.chooses_next_action_first and outcome.flags()[0]:
             # SARSA: lanes just reset act anew at their start state; the draws come only from
             # the blocks that have such a lane, as each block alone would draw
             with agent.drawing_for(outcome.done):
@@ -182,6 +188,7 @@ class TrainingStep:
             next_action = agent.act(x_next, phi_root, agent.level(trial_next), draws)
         not_finite = ~(torch.isfinite(obs_next).all(-1) & torch.isfinite(nxt["lyapunov"]).squeeze(-1)
                        & torch.isfinite(applied).squeeze(-1))
+        flags = torch.stack((done.any(), ended.any(), violation.any()))
         outcome = StepOutcome(totals, done, ended, terminated.squeeze(-1), nxt["time"].squeeze(-1),
-                              applied.squeeze(-1), violation.squeeze(-1), not_finite)
+                              applied.squeeze(-1), violation.squeeze(-1), not_finite, flags)
         return LaneState(x_next, t_next, next_action, phi_root, trial_next, acc_next), outcome
