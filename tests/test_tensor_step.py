@@ -91,9 +91,20 @@ def _cfg(algorithm: str, system: str = "pendulum") -> ExperimentConfig:
                                                ("cacla", "double_integrator")])
 def test_the_compiled_step_equals_the_eager_step(algorithm, system):
     cfg = _cfg(algorithm, system)
-    eager = train(cfg, progress=False)
-    compiled = train(dataclasses.replace(cfg, compile=True), progress=False)
-    a, b = eager.records, compiled.records
+    _same_records(train(cfg, progress=False).records,
+                  train(dataclasses.replace(cfg, compile=True), progress=False).records)
+    if algorithm == "sarsa":  # another value table and seed reuse the graph: the table is an input, not baked in
+        from safe_rl.training import step
+
+        compiled = len(step._COMPILED)
+        other = dataclasses.replace(cfg, seed=9)
+        other.sarsa = dataclasses.replace(cfg.sarsa, values=[0.3, 0.8])
+        _same_records(train(other, progress=False).records,
+                      train(dataclasses.replace(other, compile=True), progress=False).records)
+        assert len(step._COMPILED) == compiled
+
+
+def _same_records(a, b) -> None:
     for name in ("steps", "violations", "corrections", "truncated"):
         assert torch.equal(getattr(a, name), getattr(b, name)), name
     for name in ("end_time", "ret", "mean_w"):

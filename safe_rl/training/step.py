@@ -16,6 +16,7 @@ control flow and runs the step eagerly (stated once in the log and in :attr:`Tra
 
 from __future__ import annotations
 
+import functools
 import logging
 import types
 from typing import NamedTuple
@@ -24,6 +25,7 @@ import torch
 
 from safe_rl.envs.tensor_step import ConstrainedStep
 from safe_rl.training.agents import Agent
+from safe_rl.training.lane_groups import lane_key
 
 log = logging.getLogger(__name__)
 
@@ -66,20 +68,29 @@ class StepOutcome(NamedTuple):
         return done, ended, violation
 
 
-def _compiled(method):
-    """``torch.compile`` of a bound method with a cache of its own and tensor guards only.
+#: compiled steps by what they bake in (see :func:`_compiled_step`)
+_COMPILED: dict[str, object] = {}
 
-    Dynamo keys its cache on the code object; a private copy of the code gives this instance
-    its own cache, so nothing compiled for another step (another config, lane count or
-    system) can be reused here. Within the instance only the tensors' shapes, dtypes and
-    strides can change, so only they are guarded (checking every config constant on every
-    call would cost more than the arithmetic of a step).
+
+def _compiled_step(key: str):
+    """``torch.compile`` of :meth:`TrainingStep._step`, one per ``key``, with tensor guards only.
+
+    Dynamo keys its cache on the code object; each ``key`` gets a private copy of the code, so
+    a graph is reused only by steps with the same key: everything the step reads that is not a
+    tensor (every config value but the seed, the name and the lane count; the system's
+    parameters) is in it. Tensors — states, weights, the per-lane value table — are inputs of
+    the graph, and only their shapes, dtypes and strides are guarded (checking every config
+    constant on every call costs more than a 20-lane step's arithmetic); a new lane count
+    compiles once more under the same key.
     """
-    fn = method.__func__
-    private = types.FunctionType(fn.__code__.replace(), fn.__globals__, fn.__name__, fn.__defaults__, fn.__closure__)
-    bound = types.MethodType(private, method.__self__)
-    return torch.compile(bound, dynamic=False, fullgraph=True,
-                         options={"guard_filter_fn": torch.compiler.keep_tensor_guards_unsafe, **COMPILE_OPTIONS})
+    if key not in _COMPILED:
+        fn = TrainingStep._step
+        private = types.FunctionType(fn.__code__.replace(), fn.__globals__, fn.__name__, fn.__defaults__,
+                                     fn.__closure__)
+        _COMPILED[key] = torch.compile(private, dynamic=False, fullgraph=True, recompile_limit=64,
+                                       options={"guard_filter_fn": torch.compiler.keep_tensor_guards_unsafe,
+                                                **COMPILE_OPTIONS})
+    return _COMPILED[key]
 
 
 def any_lane(mask: torch.Tensor) -> bool:
@@ -124,7 +135,11 @@ class TrainingStep:
         self.mode = "compiled" if compile and traceable else "eager"
         if compile and not traceable:
             log.info("training step: eager (the %s interval has data-dependent control flow)", backend)
-        self._fn = _compiled(self._step) if self.mode == "compiled" else self._step
+        if self.mode == "compiled":
+            key = repr((lane_key(agent.cfg), str(self.device), backend, self.trials))
+            self._fn = functools.partial(_compiled_step(key), self)
+        else:
+            self._fn = self._step
 
     # ---- the first action ---------------------------------------------------------------------
     @torch.no_grad()
