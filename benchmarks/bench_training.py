@@ -75,7 +75,8 @@ def ours(runs: int, trials: int, integrator: str, compile_step: bool = True,
     """``(lane-steps/s, seconds, first-call seconds)`` of the real training loop.
 
     ``integrator``: ``native`` (the C interval, the shipped configs' choice), ``torch`` (the
-    pendulum's torch RK4, no C: inside a compiled step it is traced into the step's graph),
+    pendulum's torch RK4 in compiled column-form chunks, no C: what a system written only in
+    torch gets; it runs between the compiled step's two graphs),
     or ``dopri5-matlab`` (the adaptive Dormand-Prince at MATLAB's ode45 defaults; its step
     stays eager). ``compile_step``: the training step as one ``torch.compile`` graph (the
     shipped configs) or eager. The first call (a 2-trial run: compilation, kernel build) is
@@ -86,7 +87,8 @@ def ours(runs: int, trials: int, integrator: str, compile_step: bool = True,
     if integrator == "dopri5-matlab":  # MATLAB's ode45 defaults, the adaptive torch Dormand-Prince
         cfg.integrator = IntegratorConfig(method="dopri5", rtol=1e-3, atol=1e-6)
     else:
-        cfg.integrator = IntegratorConfig(method="rk4", substeps=40, chunk=10, native=integrator == "native")
+        cfg.integrator = IntegratorConfig(method="rk4", substeps=40, chunk=10, native=integrator == "native",
+                                          compile=integrator == "torch")  # torch: its compiled column-form chunks
     start = time.perf_counter()
     train(dataclasses.replace(cfg, trials=2), progress=False)  # first call: compile / build
     first = time.perf_counter() - start

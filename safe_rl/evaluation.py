@@ -36,6 +36,25 @@ class RolloutSummary:
         return out
 
 
+def constant_parameter_steps(env, action: torch.Tensor):
+    """Each step's ``next`` tensordict of every lane of ``env`` sending its constant ``action``
+    (``(N, 1)``) from the reset state, until every lane's trial has ended (the one constant-``w``
+    rollout: :func:`rollout_constant` and :func:`safe_rl.bounds.constant_parameter_end_times`).
+
+    A lane whose trial ended keeps stepping from where it stopped until the last one ends;
+    callers read each lane's first ``done``. A caller may stop early by breaking out.
+    """
+    finished = torch.zeros(env.batch_size[0], dtype=torch.bool, device=env.device)
+    td = env.reset()
+    for _ in range(env.base_env.max_steps):
+        nxt = env.step(td.set("action", action))["next"]
+        yield nxt
+        finished |= nxt["done"].squeeze(-1)
+        if bool(finished.all()):
+            return
+        td = nxt.exclude("reward", "done", "terminated", "truncated")
+
+
 def rollout_constant(system: str, w: float, *, integrator: IntegratorConfig | None = None,
                      device: str = "cpu", max_steps: int | None = None, **system_kwargs) -> RolloutSummary:
     """One trial from the start state with the agent always sending ``w``.
@@ -65,17 +84,13 @@ def rollout_constant(system: str, w: float, *, integrator: IntegratorConfig | No
     applied = env.base_env.clamp_param(action)
     record(td["observation"], td["time"], applied)
     min_l = float(sys_.lyapunov(td["observation"])[0])
-    while True:
-        nxt = env.step(td.set("action", action))["next"]
+    for nxt in constant_parameter_steps(env, action):
         steps += 1
         violations += int(nxt["lyapunov_violation"].sum())
         corrections += int(nxt["action_corrected"].sum())
         applied = nxt["applied_param"]
         min_l = min(min_l, float(nxt["lyapunov"].min()))
         record(nxt["observation"], nxt["time"], applied)
-        if bool(nxt["done"].any()):
-            break
-        td = nxt
     truncated = bool(nxt["truncated"].any())
     end = math.nan if truncated else float(nxt["time"])
     return RolloutSummary(system=system, w=float(w), applied_w=float(applied), end_time=end, steps=steps,

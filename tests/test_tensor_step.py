@@ -79,7 +79,7 @@ def _cfg(algorithm: str, system: str = "pendulum") -> ExperimentConfig:
     cfg = ExperimentConfig(name=f"c-{algorithm}", algorithm=algorithm, system=system, runs=3, trials=6, seed=4)
     if system == "pendulum":
         cfg.integrator = IntegratorConfig(method="rk4", native=True)
-    else:  # a system written only in torch: its RK4 interval is traced into the step's graph
+    else:  # a system written only in torch: its RK4 interval runs between the step's two graphs
         cfg.rbf.centers = [9, 9]
         cfg.gamma = 0.9
         cfg.integrator = IntegratorConfig(method="rk4", substeps=4, chunk=4)
@@ -116,11 +116,13 @@ def test_the_step_mode_is_decided_once_and_stated(caplog):
     from safe_rl.training.agents import build_agent
     from safe_rl.training.loop import make_training_env
 
-    cfg = _cfg("cacla")
-    cfg.integrator = IntegratorConfig(method="dopri5")
-    env = make_training_env(cfg, "cpu")
-    agent = build_agent(cfg, env.base_env.system, torch.Generator().manual_seed(0), "cpu")
-    with caplog.at_level("INFO", logger="safe_rl.training.step"):
-        step = TrainingStep(env, agent, cfg.trials, compile=True)
-    assert step.mode == "eager" and "data-dependent" in caplog.text
-    assert TrainingStep(env, agent, cfg.trials).mode == "eager"
+    for method, graphs in (("rk4", "one graph"), ("dopri5", "two graphs")):
+        cfg = _cfg("cacla")
+        cfg.integrator = IntegratorConfig(method=method, native=True)
+        env = make_training_env(cfg, "cpu")
+        agent = build_agent(cfg, env.base_env.system, torch.Generator().manual_seed(0), "cpu")
+        caplog.clear()
+        with caplog.at_level("INFO", logger="safe_rl.training.step"):
+            step = TrainingStep(env, agent, cfg.trials, compile=True)
+        assert step.mode == "compiled" and graphs in caplog.text, caplog.text
+        assert TrainingStep(env, agent, cfg.trials).mode == "eager"

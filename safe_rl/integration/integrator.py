@@ -147,11 +147,18 @@ class Integrator:
         state columns) lets a compiled chunk fuse into one loop; without it the tensor forms
         are adapted.
         """
-        c = self.config
         if self.prepare is not None:
             w = self.prepare(w)
-        if self.native is not None:
+        if self.native is not None:  # (inside torch.compile: one custom-operator node)
             return self.native(x, w)
+        return self._torch_interval(x, w, h0)
+
+    @torch.compiler.disable
+    def _torch_interval(self, x: torch.Tensor, w: torch.Tensor, h0: torch.Tensor | None) -> IntervalResult:
+        """The torch RK4 or dopri5 interval. A compiled training step does not trace it: the
+        interval runs as configured (its own compiled chunks, or eagerly) between the step's
+        graphs, rather than as thousands of traced nodes (minutes of compilation)."""
+        c = self.config
         if c.method == "rk4":
             return integrate_rk4(self.rhs, x, w, self.duration, event=self.event, substeps=c.substeps,
                                  chunk=c.chunk, chunk_fn=self._step, refine_fn=self._refine, columns=True)

@@ -19,6 +19,8 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
+from safe_rl.periodic import wrap_periodic
+
 #: total exponent beyond which an activation is flushed to exactly zero: e^-700 ≈ 1e-304 is still a
 #: normal float64, so no product of per-dimension factors can become a (slow) denormal
 _FLUSH = 700.0
@@ -105,7 +107,7 @@ class RBFNetwork(nn.Module):
         for j, period in enumerate(self.periods):
             d = x[..., j:j + 1] - getattr(self, f"centers_{j}")  # (..., n_j)
             if period is not None:
-                d = torch.remainder(d + 0.5 * period, period) - 0.5 * period
+                d = wrap_periodic(d, period)
             arg = d * d * getattr(self, f"inv_width_{j}")
             far = arg > flush
             if arg.requires_grad:  # (autograd needs exp's output untouched)

@@ -19,6 +19,8 @@ from abc import ABC, abstractmethod
 
 import torch
 
+from safe_rl.periodic import wrap_periodic
+
 
 class ControlAffineSystem(ABC):
     """Base class for a control-affine system with a CLF and a base-controller family.
@@ -145,7 +147,7 @@ class ControlAffineSystem(ABC):
         for i, period in enumerate(self.periods):
             xi = x[..., i]
             if period is not None:
-                xi = torch.remainder(xi + 0.5 * period, period) - 0.5 * period
+                xi = wrap_periodic(xi, period)
             cols.append(xi)
         return torch.stack(cols, -1)
 

@@ -21,6 +21,7 @@ from pathlib import Path
 
 import torch
 
+from safe_rl.periodic import wrap_periodic
 from safe_rl.systems.base import ControlAffineSystem
 from safe_rl.systems.params import require_positive, require_positive_int, resolve_params
 
@@ -136,7 +137,11 @@ class Pendulum(ControlAffineSystem):
     # ---- energy, CLF, regions -----------------------------------------------------------------
     def energy(self, x: torch.Tensor) -> torch.Tensor:
         """Mechanical energy ``M = (g/l)(1 + cos θ) + ½θ̇²`` (eq. 11)."""
-        return self._a * (1.0 + torch.cos(x[..., THETA])) + 0.5 * x[..., THETA_DOT] ** 2
+        return self._energy(x[..., THETA], x[..., THETA_DOT])
+
+    def _energy(self, theta: torch.Tensor, theta_dot: torch.Tensor) -> torch.Tensor:
+        """``M`` on the two state columns (the one definition :meth:`energy` and the controller use)."""
+        return self._a * (1.0 + torch.cos(theta)) + 0.5 * theta_dot**2
 
     def lyapunov(self, x: torch.Tensor) -> torch.Tensor:
         """``L = M_top − M`` (the paper's ``2 − M``)."""
@@ -148,8 +153,11 @@ class Pendulum(ControlAffineSystem):
 
     def goal_event(self, x: torch.Tensor) -> torch.Tensor:
         """``‖(wrap θ, θ̇)‖² − r²``: ≤ 0 inside G1."""
-        theta = torch.remainder(x[..., THETA] + math.pi, 2 * math.pi) - math.pi
-        return theta**2 + x[..., THETA_DOT] ** 2 - self.params.goal_radius**2
+        return self._goal_event(x[..., THETA], x[..., THETA_DOT])
+
+    def _goal_event(self, theta_raw: torch.Tensor, theta_dot: torch.Tensor) -> torch.Tensor:
+        theta = wrap_periodic(theta_raw, 2 * math.pi)
+        return theta**2 + theta_dot**2 - self.params.goal_radius**2
 
     # ---- the MEA controller family ------------------------------------------------------------
     @property
@@ -210,9 +218,9 @@ class Pendulum(ControlAffineSystem):
 
     def _control(self, theta_raw: torch.Tensor, theta_dot: torch.Tensor, prepared: torch.Tensor) -> torch.Tensor:
         """``controller_prepared`` on the two state columns (``θ`` not yet wrapped)."""
-        theta = torch.remainder(theta_raw + math.pi, 2 * math.pi) - math.pi
+        theta = wrap_periodic(theta_raw, 2 * math.pi)
         u_max = self.params.u_max
-        excess = self._a * (1.0 + torch.cos(theta)) + 0.5 * theta_dot**2 - self.energy_top
+        excess = self._energy(theta, theta_dot) - self.energy_top
         pump = self.mea(theta, theta_dot, prepared[..., 0:1], prepared).clamp(-u_max, u_max)
         k = self.params.dissipation_gain
         if self.params.taper:
@@ -255,8 +263,7 @@ class Pendulum(ControlAffineSystem):
 
     def goal_event_columns(self, cols: tuple[torch.Tensor, ...]) -> torch.Tensor:
         """``goal_event`` on the columns ``(θ, θ̇)``."""
-        theta = torch.remainder(cols[THETA] + math.pi, 2 * math.pi) - math.pi
-        return (theta**2 + cols[THETA_DOT] ** 2 - self.params.goal_radius**2).squeeze(-1)
+        return self._goal_event(cols[THETA], cols[THETA_DOT]).squeeze(-1)
 
     def start_state(self, batch: int, *, dtype: torch.dtype = torch.float64, device: torch.device | str = "cpu") -> torch.Tensor:
         """Hanging down at rest, ``(π, 0)`` wrapped to ``(-π, 0)``."""

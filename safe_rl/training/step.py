@@ -8,10 +8,10 @@ step adds is the order and the per-trial running totals.
 
 Every random number is drawn eagerly, before the step, from the experiment's generator
 (:meth:`~safe_rl.training.agents.Agent.draws`), so the step itself is a pure function of
-tensors. With ``compile=True`` it runs as one ``torch.compile`` graph: the native RK4 interval
-is a custom operator inside it, a torch RK4 interval is traced into it, so a system written
-only in torch gets the same single graph. An adaptive dopri5 interval has data-dependent
-control flow and runs the step eagerly (stated once in the log and in :attr:`TrainingStep.mode`).
+tensors. With ``compile=True`` it runs under ``torch.compile``: with the native RK4 interval as
+one graph (the interval is the custom operator ``safe_rl::native_rk4`` inside it); with a torch
+interval (RK4 or dopri5, for a system written only in torch) as two graphs, before and after
+the interval, which runs as its integrator is configured (compiled RK4 chunks or eagerly).
 """
 
 from __future__ import annotations
@@ -72,7 +72,7 @@ class StepOutcome(NamedTuple):
 _COMPILED: dict[str, object] = {}
 
 
-def _compiled_step(key: str):
+def _compiled_step(key: str, fullgraph: bool):
     """``torch.compile`` of :meth:`TrainingStep._step`, one per ``key``, with tensor guards only.
 
     Dynamo keys its cache on the code object; each ``key`` gets a private copy of the code, so
@@ -87,7 +87,7 @@ def _compiled_step(key: str):
         fn = TrainingStep._step
         private = types.FunctionType(fn.__code__.replace(), fn.__globals__, fn.__name__, fn.__defaults__,
                                      fn.__closure__)
-        _COMPILED[key] = torch.compile(private, dynamic=False, fullgraph=True, recompile_limit=64,
+        _COMPILED[key] = torch.compile(private, dynamic=False, fullgraph=fullgraph, recompile_limit=64,
                                        options={"guard_filter_fn": torch.compiler.keep_tensor_guards_unsafe,
                                                 **COMPILE_OPTIONS})
     return _COMPILED[key]
@@ -129,15 +129,17 @@ class TrainingStep:
         self.agent = agent
         self.trials = int(trials)
         self.device = env.device
-        backend = self.transition.base.integrator.backend
-        traceable = not backend.endswith("dopri5")
+        integrator = self.transition.base.integrator
         #: ``compiled`` or ``eager``: decided here, once
-        self.mode = "compiled" if compile and traceable else "eager"
-        if compile and not traceable:
-            log.info("training step: eager (the %s interval has data-dependent control flow)", backend)
+        self.mode = "compiled" if compile else "eager"
         if self.mode == "compiled":
-            key = repr((lane_key(agent.cfg), str(self.device), backend, self.trials))
-            self._fn = functools.partial(_compiled_step(key), self)
+            # the native interval is a node of the step's one graph; a torch interval runs between
+            # two graphs, as the integrator is configured (see Integrator._torch_interval)
+            whole = integrator.native is not None
+            key = repr((lane_key(agent.cfg), str(self.device), integrator.backend, self.trials))
+            self._fn = functools.partial(_compiled_step(key, fullgraph=whole), self)
+            log.info("training step: compiled, %s (%s interval)", "one graph" if whole else
+                     "two graphs around the interval", integrator.backend)
         else:
             self._fn = self._step
 
