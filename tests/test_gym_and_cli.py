@@ -22,6 +22,27 @@ def test_gym_env_passes_the_checker():
     check_env(env.unwrapped, skip_render_check=True)
 
 
+def test_a_float32_gym_env_passes_the_checker_and_ends_when_the_float64_one_does():
+    """float32 spaces, observations and actions; the trial (integrated in float64) ends alike."""
+    single = gym.make("safe_rl/Pendulum-v0", dtype="float32").unwrapped
+    check_env(single, skip_render_check=True)
+    assert single.observation_space.dtype == np.float32 and single.action_space.dtype == np.float32
+    ends = []
+    for dtype in ("float32", "float64"):
+        env = gym.make("safe_rl/Pendulum-v0", dtype=dtype).unwrapped
+        obs, _ = env.reset(seed=0)
+        for _ in range(200):
+            obs, _, terminated, truncated, info = env.step(np.array([0.225], dtype=dtype))
+            assert obs.dtype == np.dtype(dtype) and not info["lyapunov_violation"]
+            if terminated or truncated:
+                break
+        assert terminated
+        ends.append(info["time"])
+    assert abs(ends[0] - ends[1]) < 1e-3
+    with pytest.raises(ValueError, match="dtype must be float32 or float64"):
+        gym.make("safe_rl/Pendulum-v0", dtype="int8")
+
+
 def test_gym_env_sanitizes_and_reports():
     env = gym.make("safe_rl/Pendulum-v0").unwrapped
     obs, info = env.reset(seed=1)

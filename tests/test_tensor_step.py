@@ -89,7 +89,7 @@ def _cfg(algorithm: str, system: str = "pendulum") -> ExperimentConfig:
 @pytest.mark.slow
 @pytest.mark.parametrize("algorithm, system", [("sarsa", "pendulum"), ("cacla", "pendulum"),
                                                ("cacla", "double_integrator")])
-def test_the_compiled_step_equals_the_eager_step(algorithm, system):
+def test_the_compiled_step_equals_the_eager_step(algorithm, system, tmp_path):
     cfg = _cfg(algorithm, system)
     _same_records(train(cfg, progress=False).records,
                   train(dataclasses.replace(cfg, compile=True), progress=False).records)
@@ -99,9 +99,16 @@ def test_the_compiled_step_equals_the_eager_step(algorithm, system):
         compiled = len(step._COMPILED)
         other = dataclasses.replace(cfg, seed=9)
         other.sarsa = dataclasses.replace(cfg.sarsa, values=[0.3, 0.8])
-        _same_records(train(other, progress=False).records,
-                      train(dataclasses.replace(other, compile=True), progress=False).records)
+        compiled_other = train(dataclasses.replace(other, compile=True), progress=False)
+        _same_records(train(other, progress=False).records, compiled_other.records)
         assert len(step._COMPILED) == compiled
+        # interrupted and resumed from its checkpoint, the compiled run gives bitwise its records
+        ckpt = tmp_path / "c.pt"
+        train(dataclasses.replace(other, compile=True), checkpoint=ckpt, progress=False,
+              max_env_steps=compiled_other.env_steps // 2)
+        resumed = train(dataclasses.replace(other, compile=True), checkpoint=ckpt, resume=True, progress=False)
+        for name, value in compiled_other.records.as_dict().items():
+            assert torch.equal(value.nan_to_num(-1), getattr(resumed.records, name).nan_to_num(-1)), name
 
 
 def _same_records(a, b) -> None:

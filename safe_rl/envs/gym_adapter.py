@@ -17,7 +17,10 @@ class GymCLFEnv(gym.Env):
     """A single-lane gymnasium env around ``make_env(system)``; any action is sanitized.
 
     Observations are the wrapped state; the action is ``w`` in the family's effective range
-    (values outside it are mapped in and reported as ``info["action_corrected"]``). ``info``
+    (values outside it are mapped in and reported as ``info["action_corrected"]``). With
+    ``dtype="float32"`` (or ``np.float32``) the spaces, observations and actions are float32,
+    the usual dtype of gymnasium agents; the system is still integrated and audited in float64
+    (``make_env(..., dtype=torch.float32)``). ``info``
     also carries ``time``, ``lyapunov``, ``lyapunov_violation``, ``applied_param`` and, with
     ``action="torque", safety_filter=alpha``, the filter's ``filter_*`` entries.
 
@@ -28,20 +31,30 @@ class GymCLFEnv(gym.Env):
         >>> obs, info = env.reset(seed=0)
         >>> obs.shape
         (2,)
+        >>> gym.make("safe_rl/Pendulum-v0", dtype="float32").reset(seed=0)[0].dtype
+        dtype('float32')
     """
 
     metadata = {"render_modes": []}
 
-    def __init__(self, system: str = "pendulum", num_envs: int = 1, **kwargs: Any) -> None:
+    def __init__(self, system: str = "pendulum", num_envs: int = 1, dtype: Any = "float64", **kwargs: Any) -> None:
         super().__init__()
         if num_envs != 1:
             raise ValueError(f"a gymnasium env here is one lane, got num_envs={num_envs!r}; for a batch use "
                              "gymnasium.make_vec or safe_rl.make_env(..., num_envs=N)")
-        self._env = make_env(system, num_envs=1, **kwargs)
+        try:
+            self._dtype = np.dtype(str(dtype).removeprefix("torch."))
+        except TypeError:
+            self._dtype = None
+        if self._dtype not in (np.float32, np.float64):
+            raise ValueError(f"dtype must be float32 or float64, got {dtype!r}")
+        torch_dtype = torch.float32 if self._dtype == np.float32 else torch.float64
+        self._env = make_env(system, num_envs=1, dtype=torch_dtype, **kwargs)
         s = self._env.base_env.system
-        high = np.array([math.pi if p is not None else np.inf for p in s.periods], dtype=np.float64)
-        self.observation_space = gym.spaces.Box(-high, high, dtype=np.float64)
-        self.action_space = gym.spaces.Box(s.param_low, s.param_high, shape=(1,), dtype=np.float64)
+        high = np.array([math.pi if p is not None else np.inf for p in s.periods], dtype=self._dtype)
+        self.observation_space = gym.spaces.Box(-high, high, dtype=self._dtype)
+        self.action_space = gym.spaces.Box(s.param_low, s.param_high, shape=(1,), dtype=self._dtype)
+        self._action_dtype = torch_dtype
         self._td = None
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -52,7 +65,7 @@ class GymCLFEnv(gym.Env):
     def step(self, action):
         if self._td is None:
             raise RuntimeError("call reset() before step()")
-        a = torch.as_tensor(np.asarray(action, dtype=np.float64).reshape(1, 1))
+        a = torch.as_tensor(np.asarray(action, dtype=np.float64).reshape(1, 1)).to(self._action_dtype)
         td = self._env.step(self._td.set("action", a))
         nxt = td["next"]
         self._td = nxt.exclude("reward", "done", "terminated", "truncated")
@@ -68,9 +81,7 @@ class GymCLFEnv(gym.Env):
                 info[key] = bool(value) if value.dtype == torch.bool else float(value)
         return (self._obs(nxt), float(nxt["reward"]), bool(nxt["terminated"]), bool(nxt["truncated"]), info)
 
-    @staticmethod
-    def _obs(td) -> np.ndarray:
-        obs = td["observation"][0].cpu().numpy().astype(np.float64)
-        return obs
+    def _obs(self, td) -> np.ndarray:
+        return td["observation"][0].cpu().numpy().astype(self._dtype)
 
 

@@ -1,11 +1,13 @@
 """One online training loop for any CLF-constrained env and either loss.
 
-Every lane is an independent run with its own trial counter and exploration schedule. Each
-step: act → ``env.step`` (the safety transform maps and audits the action) → one SGD step of
-the loss module → per-trial bookkeeping → partial reset of the lanes that finished a trial.
-Checkpoints are taken whenever the slowest lane passes a multiple of ``checkpoint_every``
-trials; ``resume=True`` continues from the last one and reaches exactly the result of an
-uninterrupted run with the same seed.
+This layer owns a run's bookkeeping around the step: the per-trial records, checkpoints and
+resuming, progress, the logger, and blocks of lanes (several lane-compatible experiments in one
+env; one experiment is a group of one). Every lane is an independent run with its own trial
+counter and exploration schedule; the arithmetic of a step — act, the constrained env step, the
+loss module's update, the running totals, the partial reset — is
+:class:`~safe_rl.training.step.TrainingStep`'s. Checkpoints are taken whenever the slowest lane
+passes a multiple of ``checkpoint_every`` trials; ``resume=True`` continues from the last one
+and reaches exactly the result of an uninterrupted run with the same seed.
 """
 
 from __future__ import annotations

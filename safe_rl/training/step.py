@@ -136,7 +136,9 @@ class TrainingStep:
             # the native interval is a node of the step's one graph; a torch interval runs between
             # two graphs, as the integrator is configured (see Integrator._torch_interval)
             whole = integrator.native is not None
-            key = repr((lane_key(agent.cfg), str(self.device), integrator.backend, self.trials))
+            system = self.transition.base.system
+            key = repr((lane_key(agent.cfg), f"{type(system).__module__}.{type(system).__qualname__}",
+                        str(self.device), integrator.backend, self.trials))
             self._fn = functools.partial(_compiled_step(key, fullgraph=whole), self)
             log.info("training step: compiled, %s (%s interval)", "one graph" if whole else
                      "two graphs around the interval", integrator.backend)
