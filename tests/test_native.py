@@ -14,7 +14,7 @@ from safe_rl import make_env
 from safe_rl.integration import Integrator
 from safe_rl.integration import native as native_mod
 from safe_rl.integration.integrator import IntegratorConfig
-from safe_rl.integration.native import NativeRK4, NativeUnavailable
+from safe_rl.integration.native import NativeDopri5, NativeRK4, NativeUnavailable
 from safe_rl.systems import Pendulum
 
 U_MAX = 0.225
@@ -54,6 +54,30 @@ def test_native_equals_torch_rk4_to_rounding(params):
     assert torch.allclose(a.hit_time, b.hit_time, atol=1e-13, rtol=0)
     # most lanes are bitwise equal: the differences are single roundings of sin/cos
     assert float((a.x == b.x).all(-1).double().mean()) > 0.9
+
+
+@pytest.mark.parametrize("tolerances", [(1e-6, 1e-9), (1e-3, 1e-6)], ids=["default", "matlab"])
+@pytest.mark.parametrize("params", [{}, {"taper": False}], ids=["paper", "hard-switch"])
+def test_native_dopri5_equals_torch_dopri5_to_rounding(params, tolerances):
+    """Lane by lane the batched torch Dormand-Prince: the same steps, accepts, entries."""
+    p = Pendulum(**params)
+    rtol, atol = tolerances
+
+    def make(native: bool) -> Integrator:
+        return Integrator(p.closed_loop_prepared, p.goal_event, 0.25,
+                          IntegratorConfig(method="dopri5", rtol=rtol, atol=atol, native=native),
+                          prepare=p.prepare_param, native=p.native_system())
+    torch_dp, c_dp = make(False), make(True)
+    assert torch_dp.backend == "eager-dopri5" and c_dp.backend == "native-dopri5"
+    x, w = _lanes(1500, seed=7 + len(params))
+    a, b = torch_dp(x, w), c_dp(x, w)
+    assert 5 <= int(a.hit.sum()) < 1500 and bool(b.hit[0]) and float(b.hit_time[0]) == 0.0
+    assert torch.equal(a.hit, b.hit) and a.attempts == b.attempts
+    assert torch.allclose(a.x, b.x, atol=1e-12, rtol=0)
+    assert torch.allclose(a.hit_time, b.hit_time, atol=1e-12, rtol=0)
+    # a step size that collapses (a non-finite state) is an error, not a hang
+    with pytest.raises(RuntimeError, match="step size collapsed"):
+        c_dp(torch.full((2, 2), math.nan, dtype=torch.float64), w[:2])
 
 
 def test_native_end_times_agree_with_scipy():
@@ -140,9 +164,14 @@ def test_bad_inputs_are_refused():
         step(torch.zeros(3, 3, dtype=torch.float64), torch.zeros(3, 3, dtype=torch.float64))
     with pytest.raises(ValueError, match="substeps"):
         NativeRK4(p.native_system(), 0.25, 0)
-    # like substeps and chunk, the flag only concerns rk4: dopri5 ignores it
-    p_dopri = Integrator(p.closed_loop, p.goal_event, 0.25, IntegratorConfig(native=True), native=p.native_system())
-    assert p_dopri.native is None
+    with pytest.raises(ValueError, match="expected x"):
+        NativeDopri5(p.native_system(), 0.25, rtol=1e-6, atol=1e-9)(torch.zeros(3, 1, dtype=torch.float64),
+                                                                    torch.zeros(3, 3, dtype=torch.float64))
+    # a given first step size (h0) is the torch dopri5's option: the native kernel starts at duration / 4
+    p_dopri = Integrator(p.closed_loop_prepared, p.goal_event, 0.25, IntegratorConfig(native=True),
+                         prepare=p.prepare_param, native=p.native_system())
+    x, w = p.start_state(2), torch.full((2, 1), 0.2, dtype=torch.float64)
+    assert torch.equal(p_dopri(x, w).x, p_dopri(x, w, h0=torch.full((2, 1), 0.0625, dtype=torch.float64)).x)
 
 
 def test_an_unwritable_cache_folder_falls_back_to_a_temporary_one(monkeypatch, tmp_path):
@@ -227,7 +256,8 @@ def test_a_library_changed_after_its_build_is_rebuilt(monkeypatch, tmp_path, cap
     ("pendulum", {"method": "rk4", "native": True}, torch.float64, "native-rk4", False),
     ("pendulum", {"method": "rk4", "native": True}, torch.float32, "eager-rk4", True),
     ("pendulum", {"method": "rk4"}, torch.float64, "eager-rk4", False),
-    ("pendulum", {"method": "dopri5", "native": True}, torch.float64, "eager-dopri5", False),
+    ("pendulum", {"method": "dopri5", "native": True}, torch.float64, "native-dopri5", False),
+    ("pendulum", {"method": "dopri5", "native": True}, torch.float32, "eager-dopri5", True),
     ("pendulum", {}, torch.float64, "eager-dopri5", False),
     ("cart_pole", {"method": "rk4", "native": True}, torch.float64, "eager-rk4", True),
 ])

@@ -123,9 +123,10 @@ def test_the_step_mode_is_decided_once_and_stated(caplog):
     from safe_rl.training.agents import build_agent
     from safe_rl.training.loop import make_training_env
 
-    for method, graphs in (("rk4", "one graph"), ("dopri5", "two graphs")):
+    for method, native, graphs in (("rk4", True, "one graph"), ("dopri5", True, "one graph"),
+                                   ("dopri5", False, "two graphs")):
         cfg = _cfg("cacla")
-        cfg.integrator = IntegratorConfig(method=method, native=True)
+        cfg.integrator = IntegratorConfig(method=method, native=native)
         env = make_training_env(cfg, "cpu")
         agent = build_agent(cfg, env.base_env.system, torch.Generator().manual_seed(0), "cpu")
         caplog.clear()

@@ -11,7 +11,7 @@ import torch
 
 from safe_rl.integration.dopri5 import dopri5_attempt, integrate_dopri5
 from safe_rl.integration.events import IntervalResult
-from safe_rl.integration.native import NativeRK4, NativeSystem, NativeUnavailable
+from safe_rl.integration.native import NativeDopri5, NativeRK4, NativeSystem, NativeUnavailable
 from safe_rl.integration.rk4 import as_columns, event_as_columns, integrate_rk4, rk4_chunk, rk4_refine
 
 log = logging.getLogger(__name__)
@@ -47,8 +47,8 @@ class IntegratorConfig:
     substeps: int = 40  # rk4 only
     chunk: int = 5  # rk4 only: unrolled steps per (compiled) call
     compile: bool = False  # torch.compile the inner step (first call compiles, ~10–40 s)
-    #: rk4 only (dopri5 ignores it): run each interval as one C loop when the system supplies its closed loop in C
-    #: (``system.native_system()``, CPU, float64); otherwise the torch path above is used
+    #: run each interval as one C loop (RK4, or the adaptive Dormand-Prince) when the system supplies
+    #: its closed loop in C (``system.native_system()``, CPU, float64); otherwise the torch path above
     native: bool = False
 
     def validate(self) -> None:
@@ -69,16 +69,17 @@ class IntegratorConfig:
 def _describe(c: IntegratorConfig) -> str:
     if c.method == "rk4":
         return f"rk4 ({c.substeps} substeps{', compile' if c.compile else ''}{', native' if c.native else ''})"
-    return f"dopri5 (rtol {c.rtol:g}, atol {c.atol:g}{', compile' if c.compile else ''})"
+    return f"dopri5 (rtol {c.rtol:g}, atol {c.atol:g}{', compile' if c.compile else ''}{', native' if c.native else ''})"
 
 
 class Integrator:
     """Integrates ``ẋ = rhs(x, w)`` over ``duration`` for every lane, locating goal entries.
 
     The backend is chosen once, here, from the config and what can run (:attr:`backend`, stated
-    in one log line; a native RK4 that cannot run falls back to the torch RK4 with a warning
-    saying why): ``native-rk4`` (the system's C closed loop, one C loop per interval, CPU
-    float64), else the torch ``rk4`` or ``dopri5``, compiled or eager as configured.
+    in one log line; a native kernel that cannot run falls back to the torch method with a
+    warning saying why): ``native-rk4`` or ``native-dopri5`` (the system's C closed loop, one C
+    loop per interval, CPU float64), else the torch ``rk4`` or ``dopri5``, compiled or eager as
+    configured.
 
     Examples:
         >>> import torch
@@ -116,26 +117,30 @@ class Integrator:
             step = functools.partial(dopri5_attempt, rhs, event, c.rtol, c.atol)
         self._step = torch.compile(step, dynamic=False, options=COMPILE_OPTIONS) if c.compile else step
         self.native, fallback = self._native_kernel(native, device, dtype)
-        #: what runs, decided once here: ``native-rk4``, ``compiled-rk4``, ``eager-rk4``,
-        #: ``compiled-dopri5`` or ``eager-dopri5``
-        self.backend = "native-rk4" if self.native is not None else f"{'compiled' if c.compile else 'eager'}-{c.method}"
+        #: what runs, decided once here: ``native-rk4``, ``native-dopri5``, ``compiled-rk4``,
+        #: ``eager-rk4``, ``compiled-dopri5`` or ``eager-dopri5``
+        kind = "native" if self.native is not None else "compiled" if c.compile else "eager"
+        self.backend = f"{kind}-{c.method}"
         if fallback:
-            log.warning("integrator: %s asks for the native RK4, but %s; running %s", _describe(c), fallback,
+            log.warning("integrator: %s asks for the native kernel, but %s; running %s", _describe(c), fallback,
                         self.backend)
         else:
             log.info("integrator: %s runs as %s", _describe(c), self.backend)
 
-    def _native_kernel(self, native: NativeSystem | None, device, dtype) -> tuple[NativeRK4 | None, str | None]:
+    def _native_kernel(self, native: NativeSystem | None, device, dtype
+                       ) -> tuple[NativeRK4 | NativeDopri5 | None, str | None]:
         """The C kernel if the config asks for it and it can run here, else why not (``None``: not asked)."""
         c = self.config
-        if not c.native or c.method != "rk4":
-            return None, None  # (``native`` is an option of rk4; dopri5 runs as torch)
+        if not c.native:
+            return None, None
         if native is None:
             return None, "the system has no native closed loop"
         if torch.device(device).type != "cpu" or dtype != torch.float64:
             return None, f"the native kernel runs on the CPU in float64, not {torch.device(device).type}/{dtype}"
         try:
-            return NativeRK4(native, self.duration, c.substeps), None
+            if c.method == "rk4":
+                return NativeRK4(native, self.duration, c.substeps), None
+            return NativeDopri5(native, self.duration, rtol=c.rtol, atol=c.atol), None
         except NativeUnavailable as err:
             return None, f"it is unavailable ({err})"
 
@@ -149,7 +154,7 @@ class Integrator:
         """
         if self.prepare is not None:
             w = self.prepare(w)
-        if self.native is not None:  # (inside torch.compile: one custom-operator node)
+        if self.native is not None and h0 is None:  # (inside torch.compile: one custom-operator node)
             return self.native(x, w)
         return self._torch_interval(x, w, h0)
 

@@ -39,6 +39,7 @@ from safe_rl.integration.events import IntervalResult
 log = logging.getLogger(__name__)
 
 KERNEL_SOURCE = Path(__file__).with_name("native") / "rk4_interval.c"
+DOPRI5_SOURCE = Path(__file__).with_name("native") / "dopri5_interval.c"
 CFLAGS = ("-O2", "-std=c99", "-fPIC", "-shared", "-fno-fast-math", "-ffp-contract=off")
 
 
@@ -157,7 +158,17 @@ def build(source: str) -> ctypes.CDLL:
     fn.restype = None
     fn.argtypes = [ctypes.c_int64, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_double,
                    ctypes.c_int64, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p]
+    fn = dll.safe_rl_dopri5_interval
+    fn.restype = ctypes.c_int64
+    fn.argtypes = [ctypes.c_int64, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_double,
+                   ctypes.c_double, ctypes.c_double, ctypes.c_int64, ctypes.c_void_p, ctypes.c_void_p,
+                   ctypes.c_void_p, ctypes.c_void_p]
     return dll
+
+
+def kernels(system: NativeSystem) -> ctypes.CDLL:
+    """The system's C closed loop built with both interval kernels (RK4 and Dormand-Prince)."""
+    return build("\n".join((system.source, KERNEL_SOURCE.read_text(), DOPRI5_SOURCE.read_text())))
 
 
 class NativeRK4:
@@ -188,28 +199,19 @@ class NativeRK4:
         self.system = system
         self.duration = float(duration)
         self.substeps = int(substeps)
-        self._fn = build(system.source + "\n" + KERNEL_SOURCE.read_text()).safe_rl_rk4_interval
+        self._fn = kernels(system).safe_rl_rk4_interval
         self._constants = torch.tensor(system.constants, dtype=torch.float64)
-        self.handle = _register(self)
+        self.handle = _register(self, (self.duration, self.substeps))
 
     def __call__(self, x: torch.Tensor, prepared: torch.Tensor) -> IntervalResult:
         """Integrate every lane of ``x`` (``(N, n)``, float64, CPU) with ``prepared`` held.
 
-        Inside ``torch.compile`` the call is the custom operator ``safe_rl::native_rk4``, so a
-        compiled training step keeps the interval in its graph (one opaque node).
+        Inside ``torch.compile`` the call is the custom operator ``safe_rl::native_interval``, so
+        a compiled training step keeps the interval in its graph (one opaque node).
         """
-        s = self.system
-        if x.device.type != "cpu" or prepared.device.type != "cpu":
-            raise ValueError("the native RK4 kernel runs on the CPU only")
-        if x.ndim != 2 or x.shape[1] != s.state_dim or prepared.shape != (x.shape[0], s.prep_dim):
-            raise ValueError(f"expected x (N, {s.state_dim}) and prepared (N, {s.prep_dim}), got "
-                             f"{tuple(x.shape)} and {tuple(prepared.shape)}")
-        x, q = x.to(torch.float64), prepared.to(torch.float64)
-        run = native_rk4 if torch.compiler.is_compiling() else self.run
-        x_out, hit, hit_time = run(x, q, self.handle)
-        return IntervalResult(x=x_out, hit=hit, hit_time=hit_time, attempts=self.substeps)
+        return _call(self, x, prepared)
 
-    def run(self, x: torch.Tensor, prepared: torch.Tensor, handle: int | None = None):
+    def run(self, x: torch.Tensor, prepared: torch.Tensor):
         """The C loop itself: ``(x_out, hit, hit_time)`` for float64 CPU inputs."""
         x, q = x.contiguous(), prepared.contiguous()
         n = x.shape[0]
@@ -221,28 +223,115 @@ class NativeRK4:
         return x_out, hit, hit_time
 
 
-#: one kernel per distinct (system, interval, substeps), by handle, so that the custom operator
-#: (which takes plain values) can find it; equal kernels share a handle, so a compiled graph that
-#: names it serves every env of that system
-_KERNELS: dict[int, NativeRK4] = {}
+class NativeDopri5:
+    """One decision interval of ``system`` by adaptive Dormand-Prince in C, lane by lane.
+
+    The accelerator of :func:`safe_rl.integration.dopri5.integrate_dopri5` (first step
+    ``duration / 4``, the same controller and goal-entry location; equal to it to rounding,
+    tested): for the pendulum about a fifth of the stage evaluations of RK4 × 40 at a better
+    end-time accuracy (``docs/speed.md``).
+
+    Args:
+        system: the closed loop in C.
+        duration: the interval, seconds.
+        rtol, atol: the error tolerances.
+        max_attempts: step attempts per lane before the interval fails (a collapsing step).
+
+    Raises:
+        NativeUnavailable: if the kernel cannot be built here.
+
+    Examples:
+        >>> import torch
+        >>> from safe_rl.systems import Pendulum
+        >>> from safe_rl.integration.native import NativeDopri5
+        >>> p = Pendulum()
+        >>> step = NativeDopri5(p.native_system(), 0.25, rtol=1e-6, atol=1e-9)
+        >>> w = torch.full((3, 1), 0.225, dtype=torch.float64)
+        >>> step(p.start_state(3), p.prepare_param(w)).x.shape
+        torch.Size([3, 2])
+    """
+
+    def __init__(self, system: NativeSystem, duration: float, *, rtol: float, atol: float,
+                 max_attempts: int = 100_000) -> None:
+        self.system = system
+        self.duration, self.rtol, self.atol = float(duration), float(rtol), float(atol)
+        self.max_attempts = int(max_attempts)
+        self._fn = kernels(system).safe_rl_dopri5_interval
+        self._constants = torch.tensor(system.constants, dtype=torch.float64)
+        self._attempts = (ctypes.c_int64 * 2)()  # the slowest lane's attempts, and the sum over lanes
+        self._lanes = 1
+        self.handle = _register(self, (self.duration, self.rtol, self.atol, self.max_attempts))
+
+    def __call__(self, x: torch.Tensor, prepared: torch.Tensor) -> IntervalResult:
+        """Integrate every lane of ``x`` (``(N, n)``, float64, CPU) with ``prepared`` held."""
+        return _call(self, x, prepared)
+
+    def run(self, x: torch.Tensor, prepared: torch.Tensor):
+        """The C loop itself: ``(x_out, hit, hit_time)``; ``RuntimeError`` if a step size collapsed."""
+        x, q = x.contiguous(), prepared.contiguous()
+        n = x.shape[0]
+        x_out = torch.empty_like(x)
+        hit = torch.empty(n, dtype=torch.bool)
+        hit_time = torch.empty(n, dtype=torch.float64)
+        status = self._fn(n, x.data_ptr(), q.data_ptr(), self._constants.data_ptr(), self.duration, self.rtol,
+                          self.atol, self.max_attempts, x_out.data_ptr(), hit.data_ptr(), hit_time.data_ptr(),
+                          self._attempts)
+        self._lanes = max(n, 1)
+        if status != 0:
+            raise RuntimeError(f"dopri5: more than {self.max_attempts} step attempts in one interval; "
+                               "the step size collapsed (is the vector field finite?)")
+        return x_out, hit, hit_time
+
+    @property
+    def attempts(self) -> int:
+        """The most step attempts any lane needed in the last interval (as the batched loop counts)."""
+        return int(self._attempts[0])
+
+    @property
+    def mean_attempts(self) -> float:
+        """Step attempts per lane in the last interval, averaged over the lanes."""
+        return int(self._attempts[1]) / self._lanes
+
+
+def _call(kernel, x: torch.Tensor, prepared: torch.Tensor) -> IntervalResult:
+    s = kernel.system
+    if x.device.type != "cpu" or prepared.device.type != "cpu":
+        raise ValueError("the native interval kernels run on the CPU only")
+    if x.ndim != 2 or x.shape[1] != s.state_dim or prepared.shape != (x.shape[0], s.prep_dim):
+        raise ValueError(f"expected x (N, {s.state_dim}) and prepared (N, {s.prep_dim}), got "
+                         f"{tuple(x.shape)} and {tuple(prepared.shape)}")
+    x, q = x.to(torch.float64), prepared.to(torch.float64)
+    if torch.compiler.is_compiling():
+        x_out, hit, hit_time = native_interval(x, q, kernel.handle)
+        return IntervalResult(x=x_out, hit=hit, hit_time=hit_time, attempts=0)
+    x_out, hit, hit_time = kernel.run(x, q)
+    attempts = kernel.attempts if isinstance(kernel, NativeDopri5) else kernel.substeps
+    return IntervalResult(x=x_out, hit=hit, hit_time=hit_time, attempts=attempts)
+
+
+#: one kernel per distinct (kind, system, settings), by handle, so that the custom operator (which
+#: takes plain values) can find it; equal kernels share a handle, so a compiled graph that names
+#: it serves every env of that system
+_KERNELS: dict[int, NativeRK4 | NativeDopri5] = {}
 _HANDLES: dict[tuple, int] = {}
 
 
-def _register(kernel: NativeRK4) -> int:
-    key = (kernel.system, kernel.duration, kernel.substeps)
+def _register(kernel, settings: tuple) -> int:
+    key = (type(kernel).__name__, kernel.system, settings)
     if key not in _HANDLES:
         _HANDLES[key] = len(_HANDLES)
         _KERNELS[_HANDLES[key]] = kernel
     return _HANDLES[key]
 
 
-@torch.library.custom_op("safe_rl::native_rk4", mutates_args=(), device_types="cpu")
-def native_rk4(x: torch.Tensor, prepared: torch.Tensor, handle: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """:meth:`NativeRK4.run` of the kernel ``handle`` as a torch operator (for ``torch.compile``)."""
+@torch.library.custom_op("safe_rl::native_interval", mutates_args=(), device_types="cpu")
+def native_interval(x: torch.Tensor, prepared: torch.Tensor, handle: int
+                    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The ``run`` of the native kernel ``handle`` as a torch operator (for ``torch.compile``)."""
     return _KERNELS[handle].run(x, prepared)
 
 
-@native_rk4.register_fake
-def _native_rk4_shapes(x, prepared, handle):
+@native_interval.register_fake
+def _native_interval_shapes(x, prepared, handle):
     n = x.shape[0]
     return torch.empty_like(x), x.new_empty(n, dtype=torch.bool), x.new_empty(n)

@@ -8,8 +8,9 @@ step adds is the order and the per-trial running totals.
 
 Every random number is drawn eagerly, before the step, from the experiment's generator
 (:meth:`~safe_rl.training.agents.Agent.draws`), so the step itself is a pure function of
-tensors. With ``compile=True`` it runs under ``torch.compile``: with the native RK4 interval as
-one graph (the interval is the custom operator ``safe_rl::native_rk4`` inside it); with a torch
+tensors. With ``compile=True`` it runs under ``torch.compile``: with a native interval (RK4 or
+Dormand-Prince) as one graph (the interval is the custom operator ``safe_rl::native_interval``
+inside it); with a torch
 interval (RK4 or dopri5, for a system written only in torch) as two graphs, before and after
 the interval, which runs as its integrator is configured (compiled RK4 chunks or eagerly).
 """

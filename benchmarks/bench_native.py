@@ -1,0 +1,63 @@
+"""Cost of one decision interval in C: RK4 × 40 against the adaptive Dormand-Prince.
+
+Every kernel integrates the same 20 lanes of the pendulum along training-like trajectories
+(constant ``w`` from 0.05 to 2 ·u_max from the start state, a lane back at the start when it
+reaches the goal), in the same process; the script prints microseconds per lane-interval,
+stage evaluations per lane-interval (dopri5: step attempts per lane × 6) and each
+kernel's ratio to RK4 × 40. End-time accuracy of each method: ``docs/speed.md``.
+
+    python benchmarks/bench_native.py [--lanes 20] [--intervals 400]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import torch
+
+from safe_rl.integration.native import NativeDopri5, NativeRK4
+from safe_rl.systems import Pendulum
+
+
+def _run(kernel, p: Pendulum, w: torch.Tensor, intervals: int) -> tuple[float, float]:
+    """``(µs per lane-interval, step attempts per lane-interval)`` along the trajectories."""
+    n = w.shape[0]
+    q = p.prepare_param(w)
+    x = p.start_state(n)
+    attempts, seconds = 0, 0.0
+    for _ in range(intervals):
+        start = time.perf_counter()
+        r = kernel(x, q)
+        seconds += time.perf_counter() - start
+        attempts += getattr(kernel, "mean_attempts", r.attempts)
+        x = torch.where(r.hit.unsqueeze(-1), p.start_state(n), p.wrap(r.x))
+    return 1e6 * seconds / (intervals * n), attempts / intervals
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--lanes", type=int, default=20)
+    parser.add_argument("--intervals", type=int, default=400)
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    p = Pendulum()
+    native = p.native_system()
+    w = torch.linspace(0.05, 2.0, args.lanes, dtype=torch.float64).unsqueeze(-1) * p.params.u_max
+    kernels = {"rk4 x 40": NativeRK4(native, 0.25, 40),
+               "dopri5 rtol 1e-6, atol 1e-9": NativeDopri5(native, 0.25, rtol=1e-6, atol=1e-9),
+               "dopri5 rtol 1e-3, atol 1e-6 (MATLAB)": NativeDopri5(native, 0.25, rtol=1e-3, atol=1e-6)}
+    for kernel in kernels.values():  # warm-up (the build is cached)
+        _run(kernel, p, w, 5)
+    base = None
+    for name, kernel in kernels.items():
+        us, attempts = _run(kernel, p, w, args.intervals)
+        evals = 4 * 40 if isinstance(kernel, NativeRK4) else 6 * attempts
+        base = base or us
+        print(f"{name:38s} {us:7.2f} µs per lane-interval  {evals:6.1f} stage evaluations per lane-interval  "
+              f"{us / base:.2f}x rk4 x 40")
+    print(f"({args.lanes} lanes, {args.intervals} intervals each, one thread)")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,108 @@
+/* Adaptive Dormand-Prince RK5(4) over one decision interval with goal-entry location, one lane
+ * at a time: the accelerator of safe_rl/integration/dopri5.py (integrate_dopri5 with h0 = None).
+ *
+ * Lane for lane the same arithmetic as the batched torch version: the same tableau and sums in
+ * the same order, the scaled RMS error, the controller (safety 0.9, factor in [0.2, 5], error
+ * floored at 1e-10), the step clipped to the interval's end and floored at 1e-12, the entry test
+ * of events.detect_entry on each accepted step and the entry located by first_crossing (shared
+ * with rk4_interval.c, which is compiled above this file). The tests hold it to the torch
+ * version to rounding.
+ *
+ * The system's rhs/event and STATE_DIM/PREP_DIM come from above (see NativeSystem in native.py).
+ */
+#include <math.h>
+#include <stdint.h>
+
+#define DP_SAFETY 0.9
+#define DP_MIN_FACTOR 0.2
+#define DP_MAX_FACTOR 5.0
+
+static const double DP_A[5][5] = {
+    {1.0 / 5},
+    {3.0 / 40, 9.0 / 40},
+    {44.0 / 45, -56.0 / 15, 32.0 / 9},
+    {19372.0 / 6561, -25360.0 / 2187, 64448.0 / 6561, -212.0 / 729},
+    {9017.0 / 3168, -355.0 / 33, 46732.0 / 5247, 49.0 / 176, -5103.0 / 18656},
+};
+static const double DP_B5[6] = {35.0 / 384, 0.0, 500.0 / 1113, 125.0 / 192, -2187.0 / 6784, 11.0 / 84};
+static const double DP_E[7] = {71.0 / 57600, 0.0, -71.0 / 16695, 71.0 / 1920, -17253.0 / 339200,
+                               22.0 / 525, -1.0 / 40};
+
+/* Integrate n lanes over [0, duration] with each lane's q held. Returns 0, or -1 if a lane
+ * needed more than max_attempts step attempts (the step size collapsed). attempts_out[0]: the
+ * largest number of attempts of any lane (the batched loop's count); attempts_out[1]: their sum. */
+int64_t safe_rl_dopri5_interval(int64_t n, const double *x0, const double *q, const double *c,
+                                double duration, double rtol, double atol, int64_t max_attempts,
+                                double *x_out, uint8_t *hit_out, double *time_out,
+                                int64_t *attempts_out) {
+    int64_t most = 0, total = 0;
+    for (int64_t lane = 0; lane < n; lane++) {
+        const double *ql = q + lane * PREP_DIM;
+        double x[STATE_DIM], xs[STATE_DIM], xn[STATE_DIM], k[7][STATE_DIM];
+        for (int i = 0; i < STATE_DIM; i++) x[i] = x0[lane * STATE_DIM + i];
+        double t = 0.0, h = duration / 4, t_hit = duration;
+        int hit = 0;
+        rhs(c, x, ql, k[0]);
+        double g0 = event(c, x);
+        int64_t attempts = 0;
+        int active = 1;
+        while (active) {
+            if (++attempts > max_attempts) return -1;
+            double h_try = h < duration - t ? h : duration - t;
+            if (h_try < 1e-12) h_try = 1e-12;
+            for (int s = 0; s < 5; s++) {
+                for (int i = 0; i < STATE_DIM; i++) {
+                    double incr = 0.0;
+                    for (int j = 0; j <= s; j++)
+                        if (DP_A[s][j] != 0.0) incr += DP_A[s][j] * k[j][i];
+                    xs[i] = x[i] + h_try * incr;
+                }
+                rhs(c, xs, ql, k[s + 1]);
+            }
+            for (int i = 0; i < STATE_DIM; i++) {
+                double sum = 0.0;
+                for (int j = 0; j < 6; j++)
+                    if (DP_B5[j] != 0.0) sum += DP_B5[j] * k[j][i];
+                xn[i] = x[i] + h_try * sum;
+            }
+            rhs(c, xn, ql, k[6]);
+            double sq = 0.0;
+            for (int i = 0; i < STATE_DIM; i++) {
+                double e = 0.0;
+                for (int j = 0; j < 7; j++)
+                    if (DP_E[j] != 0.0) e += DP_E[j] * k[j][i];
+                e = h_try * e;
+                double scale = atol + rtol * fmax(fabs(x[i]), fabs(xn[i]));
+                double r = e / scale;
+                sq += r * r;
+            }
+            double err = sqrt(sq / STATE_DIM);
+            if (err <= 1.0) {  /* accepted */
+                double g1 = event(c, xn);
+                if (event_at(c, x, k[0], xn, k[6], h_try, 0.5) <= 0 || g1 <= 0 || g0 <= 0) {
+                    double s = first_crossing(c, x, k[0], xn, k[6], h_try, g0);
+                    hermite(x, k[0], xn, k[6], h_try, s, xs);
+                    t_hit = t + s * h_try;
+                    hit = 1;
+                    for (int i = 0; i < STATE_DIM; i++) x[i] = xs[i];
+                } else {
+                    for (int i = 0; i < STATE_DIM; i++) { x[i] = xn[i]; k[0][i] = k[6][i]; }
+                    g0 = g1;
+                }
+                t = t + h_try;
+            }
+            double factor = DP_SAFETY * pow(err > 1e-10 ? err : 1e-10, -0.2);
+            factor = factor < DP_MIN_FACTOR ? DP_MIN_FACTOR : (factor > DP_MAX_FACTOR ? DP_MAX_FACTOR : factor);
+            h = h_try * factor;
+            active = !hit && t < duration * (1 - 1e-12);
+        }
+        for (int i = 0; i < STATE_DIM; i++) x_out[lane * STATE_DIM + i] = x[i];
+        hit_out[lane] = (uint8_t)hit;
+        time_out[lane] = t_hit;
+        if (attempts > most) most = attempts;
+        total += attempts;
+    }
+    attempts_out[0] = most;
+    attempts_out[1] = total;
+    return 0;
+}
