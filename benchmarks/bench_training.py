@@ -8,7 +8,7 @@ feedback law, and a numpy RBF CACLA update. With the ``bench`` extra installed, 
 hand-written numba loop of ``benchmarks/numba_cacla.py`` (one run, RK4 × 40, the same features
 and updates, compiled). All are measured in the same process; the ratios are printed.
 
-    python benchmarks/bench_training.py [--runs 20] [--wide-runs 200] [--trials 30] [--integrator native|torch]
+    python benchmarks/bench_training.py [--runs 20] [--wide-runs 200] [--trials 30] [--integrator native|torch|dopri5]
 """
 
 from __future__ import annotations
@@ -77,15 +77,14 @@ def ours(runs: int, trials: int, integrator: str, compile_step: bool = True,
     ``integrator``: ``native`` (the C interval, the shipped configs' choice), ``torch`` (the
     pendulum's torch RK4 in compiled column-form chunks, no C: what a system written only in
     torch gets; it runs between the compiled step's two graphs),
-    or ``dopri5-matlab`` (the adaptive Dormand-Prince at MATLAB's ode45 defaults; its step
-    stays eager). ``compile_step``: the training step as one ``torch.compile`` graph (the
+    or ``dopri5`` (the adaptive Dormand-Prince in C, rtol 1e-6, atol 1e-9). ``compile_step``: the training step as one ``torch.compile`` graph (the
     shipped configs) or eager. The first call (a 2-trial run: compilation, kernel build) is
     timed separately.
     """
     cfg = ExperimentConfig(name="bench", algorithm=algorithm, runs=runs, trials=trials, seed=0, checkpoint_every=10**6,
                            compile=compile_step)
-    if integrator == "dopri5-matlab":  # MATLAB's ode45 defaults, the adaptive torch Dormand-Prince
-        cfg.integrator = IntegratorConfig(method="dopri5", rtol=1e-3, atol=1e-6)
+    if integrator == "dopri5":  # the adaptive Dormand-Prince, in C
+        cfg.integrator = IntegratorConfig(method="dopri5", rtol=1e-6, atol=1e-9, native=True)
     else:
         cfg.integrator = IntegratorConfig(method="rk4", substeps=40, chunk=10, native=integrator == "native",
                                           compile=integrator == "torch")  # torch: its compiled column-form chunks
@@ -103,8 +102,9 @@ def main() -> None:
     parser.add_argument("--trials", type=int, default=30)
     parser.add_argument("--ref-steps", type=int, default=300)
     parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--integrator", choices=("native", "torch", "dopri5-matlab"), default="native",
-                        help="native: the C RK4 interval; torch: the torch RK4 (no C); dopri5-matlab: rtol 1e-3, atol 1e-6")
+    parser.add_argument("--integrator", choices=("native", "torch", "dopri5"), default="native",
+                        help="native: the C RK4 interval; torch: the torch RK4 (no C); dopri5: the C Dormand-Prince, "
+                             "rtol 1e-6")
     parser.add_argument("--no-eager", action="store_true", help="skip the eager-step row")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
@@ -119,7 +119,7 @@ def main() -> None:
         numba_rate, numba_first = numba_cacla.lane_steps_per_second()
         print(f"numba one-lane loop (benchmarks/numba_cacla.py):             {numba_rate:10.1f} lane-steps/s  "
               f"(first call {numba_first:.1f} s)")
-    label = {"native": "rk4x40 native", "torch": "rk4x40 torch, no C", "dopri5-matlab": "dopri5 rtol 1e-3"}[args.integrator]
+    label = {"native": "rk4x40 native", "torch": "rk4x40 torch, no C", "dopri5": "dopri5 native"}[args.integrator]
     lanes = [args.runs] + ([args.wide_runs] if args.wide_runs else [])
     for n in lanes:
         rate, seconds, first = ours(n, args.trials, args.integrator)

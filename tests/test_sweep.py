@@ -188,10 +188,10 @@ def test_sweep_resumes_after_kill_9_with_finished_points_unchanged(tmp_path):
 def test_explicit_points_and_a_list_of_bases(tmp_path):
     path = tmp_path / "sweep.yaml"
     path.write_text(f"base: [{CONFIGS / 'sarsa1.yaml'}, {CONFIGS / 'cacla.yaml'}]\n"
-                    "points:\n  - {integrator.method: dopri5, integrator.rtol: 1.0e-3, integrator.atol: 1.0e-6}\n")
+                    "points:\n  - {integrator.method: dopri5, integrator.rtol: 1.0e-7, integrator.atol: 1.0e-10}\n")
     sweep = load_sweep(path)
     assert [p.name for p in sweep.points] == ["sarsa1-p000", "cacla-p000"]
-    assert all(p.config.integrator.rtol == 1e-3 and p.config.integrator.method == "dopri5" for p in sweep.points)
+    assert all(p.config.integrator.rtol == 1e-7 and p.config.integrator.method == "dopri5" for p in sweep.points)
     assert sweep.swept == ["integrator.method", "integrator.rtol", "integrator.atol"]
     path.write_text(f"base: [{CONFIGS / 'cacla.yaml'}, {CONFIGS / 'cacla.yaml'}]\n")
     with pytest.raises(ValueError, match="distinct"):

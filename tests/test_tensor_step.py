@@ -76,9 +76,11 @@ def test_other_stacks_are_refused_with_a_clear_error():
 
 
 def _cfg(algorithm: str, system: str = "pendulum") -> ExperimentConfig:
+    method = "dopri5" if system.endswith("-dopri5") else "rk4"
+    system = system.removesuffix("-dopri5")
     cfg = ExperimentConfig(name=f"c-{algorithm}", algorithm=algorithm, system=system, runs=3, trials=6, seed=4)
-    if system == "pendulum":
-        cfg.integrator = IntegratorConfig(method="rk4", native=True)
+    if system == "pendulum":  # the native RK4 or Dormand-Prince: one custom-operator node of the graph
+        cfg.integrator = IntegratorConfig(method=method, native=True)
     else:  # a system written only in torch: its RK4 interval runs between the step's two graphs
         cfg.rbf.centers = [9, 9]
         cfg.gamma = 0.9
@@ -88,7 +90,7 @@ def _cfg(algorithm: str, system: str = "pendulum") -> ExperimentConfig:
 
 @pytest.mark.slow
 @pytest.mark.parametrize("algorithm, system", [("sarsa", "pendulum"), ("cacla", "pendulum"),
-                                               ("cacla", "double_integrator")])
+                                               ("cacla", "pendulum-dopri5"), ("cacla", "double_integrator")])
 def test_the_compiled_step_equals_the_eager_step(algorithm, system, tmp_path):
     cfg = _cfg(algorithm, system)
     _same_records(train(cfg, progress=False).records,

@@ -1,12 +1,14 @@
-"""RK4 intervals in plain C for systems that supply their closed loop in C (CPU only).
+"""Decision intervals in plain C for systems that supply their closed loop in C (CPU only).
 
-A compiled ``torch`` RK4 chunk spends most of its time on per-call machinery (guards,
+A compiled ``torch`` interval spends most of its time on per-call machinery (guards,
 wrappers, buffer allocation), not on arithmetic; at the 20 lanes of one experiment that is
 most of an interval's cost. A system that provides its vector field and goal event as two
-small C functions (:class:`NativeSystem`) gets the whole interval — every substep, the
-entry test and the entry refinement — as one C loop over lanes, built once with the
-system's C compiler (well under a second) into a cache folder and called through
-``ctypes``. The arithmetic is that of :mod:`safe_rl.integration.rk4` and
+small C functions (:class:`NativeSystem`) gets the whole interval — every RK4 substep
+(:class:`NativeRK4`) or every adaptive Dormand–Prince step (:class:`NativeDopri5`), the entry
+test and the entry refinement — as one C loop over lanes, built once with the system's C
+compiler (well under a second) into a cache folder and called through ``ctypes`` (inside
+``torch.compile``, as the custom operator ``safe_rl::native_interval``). The arithmetic is
+that of :mod:`safe_rl.integration.rk4`, :mod:`safe_rl.integration.dopri5` and
 :mod:`safe_rl.integration.events` (tested to agree to rounding).
 
 The cache folder is ``$SAFE_RL_NATIVE_CACHE``, else ``$XDG_CACHE_HOME/safe_rl/native``, else
@@ -49,7 +51,7 @@ class NativeUnavailable(RuntimeError):
 
 @dataclass(frozen=True)
 class NativeSystem:
-    """A system's closed loop in C, for :class:`NativeRK4`.
+    """A system's closed loop in C, for :class:`NativeRK4` and :class:`NativeDopri5`.
 
     ``source`` defines ``STATE_DIM``, ``PREP_DIM``, ``rhs(c, x, q, dx)`` and ``event(c, x)``
     (see ``native/rk4_interval.c``); ``constants`` are passed as ``c``. ``q`` is the lane's
@@ -123,7 +125,7 @@ def _compile(cc: str, source: str, folder: Path, lib: Path) -> None:
         proc = subprocess.run([cc, *CFLAGS, "-o", str(out), str(src), "-lm"], capture_output=True,
                               text=True, check=False)
         if proc.returncode != 0:
-            raise NativeUnavailable(f"{cc} failed to build the native RK4 kernel:\n{proc.stderr.strip()}")
+            raise NativeUnavailable(f"{cc} failed to build the native interval kernels:\n{proc.stderr.strip()}")
         os.chmod(out, 0o700)
         record = Path(tmp) / lib.with_suffix(".sha256").name
         record.write_text(_sha256(out))
@@ -334,4 +336,4 @@ def native_interval(x: torch.Tensor, prepared: torch.Tensor, handle: int
 @native_interval.register_fake
 def _native_interval_shapes(x, prepared, handle):
     n = x.shape[0]
-    return torch.empty_like(x), x.new_empty(n, dtype=torch.bool), x.new_empty(n)
+    return x.new_empty(x.shape), x.new_empty(n, dtype=torch.bool), x.new_empty(n)  # (run returns contiguous)

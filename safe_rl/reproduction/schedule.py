@@ -18,11 +18,9 @@ from typing import Iterator
 from safe_rl.training.config import ExperimentConfig
 from safe_rl.training.lane_groups import group_configs, lane_key
 
-#: the cost of one more lane in a step, relative to the step's fixed cost. Alone, one process
-#: measured 1.05 / 1.60 / 2.36 ms per step at 1 / 20 / 60 lanes (0.016); with both workers
-#: busy, lanes cost more (they share caches and memory bandwidth): SARSA 2 alone (20 lanes)
-#: 1.99 ms per step and SARSA 1+3+4 (60 lanes, blocks leaving at 96k and 108k steps) 467 s
-#: for 139k steps give ≈1.06 ms + 0.047 ms per lane (REPRODUCTION.md, "Cost")
+#: the cost of one more lane in a step, relative to the step's fixed cost: one process, one
+#: thread, the compiled step, SARSA 2 at 20 / 40 / 60 lanes: about 480 / 770 / 1060 µs per
+#: step, ≈ 190 µs + 14.5 µs per lane (REPRODUCTION.md, "Cost")
 LANE_COST = 0.076
 
 

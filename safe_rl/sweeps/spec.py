@@ -12,7 +12,7 @@ A sweep file is YAML::
       gamma: [0.5, 0.9]
       seed: [0, 1]
     points:                        # optional: explicit points, each a mapping of dotted keys
-      - {integrator.method: dopri5, integrator.rtol: 1.0e-3, integrator.atol: 1.0e-6}
+      - {integrator.method: dopri5, integrator.rtol: 1.0e-7, integrator.atol: 1.0e-10}
     random:                        # optional: samples drawn with their own seed
       samples: 4
       seed: 0

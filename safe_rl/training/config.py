@@ -25,6 +25,15 @@ class ConfigError(ValueError):
     """A config file is malformed; the message names the file and the key."""
 
 
+#: the loosest dopri5 tolerances training accepts. Measured with the native dopri5: rtol 1e-3 /
+#: atol 1e-6 (MATLAB's defaults) flagged 2-5 % of all steps as violations (L rising by
+#: integration error past the audit's 5e-5; SARSA 4 and CACLA, 20 runs × 100 trials: 8 419 and
+#: 5 376 of about 200 000), rtol 1e-4 / atol 1e-7 about half as many, rtol 1e-5 / atol 1e-8 none
+#: in those runs but 11 in the full Table 1 (12.5 million lane-steps; SARSA 1 and 2), and
+#: rtol 1e-6 / atol 1e-9 none in the full Table 1
+TRAINING_TOLERANCES = {"rtol": 1e-6, "atol": 1e-9}
+
+
 @dataclass
 class SarsaConfig:
     """SARSA (paper Section 3.3)."""
@@ -94,9 +103,9 @@ class ExperimentConfig:
     seed: int = 0
     paper_end_time: float | None = None  # the paper's Table 1 value, for the report
     checkpoint_every: int = 50  # trials (of the slowest lane) between checkpoints
-    #: run each training step as one torch.compile graph (the first step of each lane count
-    #: compiles, 20-40 s cold, a few seconds from the cache); the numbers are those of the eager
-    #: step up to floating-point rounding. An adaptive dopri5 interval keeps the step eager.
+    #: run each training step under torch.compile (the first step of each lane count compiles,
+    #: about 20 s cold, a few seconds from the cache): one graph with a native interval, two
+    #: around a torch interval; the numbers are those of the eager step up to rounding
     compile: bool = False
     integrator: IntegratorConfig = field(
         default_factory=lambda: IntegratorConfig(method="rk4", compile=True, native=True))
@@ -127,6 +136,11 @@ class ExperimentConfig:
                 getattr(self, name).validate()
             except ValueError as err:
                 raise ValueError(f"{name}.{err}") from None
+        if self.integrator.method == "dopri5":
+            for key, loosest in TRAINING_TOLERANCES.items():
+                _check(getattr(self.integrator, key) <= loosest, f"integrator.{key}",
+                       f"must be <= {loosest:g} for training: looser tolerances let integration error raise L "
+                       "past the audit's tolerance (flagged as violations)")
         try:
             system = make_system(self.system, **self.system_params)
         except (ValueError, TypeError) as err:

@@ -162,11 +162,10 @@ class _Run:
     # ---- one step ---------------------------------------------------------------------------
     def step(self) -> None:
         before = self.lanes
-        self.lanes, out = self.step_fn(before)
+        self.lanes, out, (_, any_ended, any_violation) = self.step_fn(before)
         self.env_steps += 1
         if self._any_in_last_trial:  # (a Python flag: no device sync on most steps)
             self._record_last_trial(before.trial, out)
-        _, any_ended, any_violation = out.flags()  # (one device sync for the three)
         if any_violation:  # (a NaN state would make every later step unsafe)
             self._stop_if_not_finite(out, before)
         if any_ended:

@@ -17,6 +17,7 @@ the interval, which runs as its integrator is configured (compiled RK4 chunks or
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import logging
 import types
@@ -69,6 +70,9 @@ class StepOutcome(NamedTuple):
         return done, ended, violation
 
 
+#: the guards a compiled step keeps: those on tensors, parameters (the weights) included
+_TENSOR_GUARDS = functools.partial(torch.compiler.keep_tensor_guards_unsafe, keep_parameters=True)
+
 #: compiled steps by what they bake in (see :func:`_compiled_step`)
 _COMPILED: dict[str, object] = {}
 
@@ -78,8 +82,8 @@ def _compiled_step(key: str, fullgraph: bool):
 
     Dynamo keys its cache on the code object; each ``key`` gets a private copy of the code, so
     a graph is reused only by steps with the same key: everything the step reads that is not a
-    tensor (every config value but the seed, the name and the lane count; the system's
-    parameters) is in it. Tensors — states, weights, the per-lane value table — are inputs of
+    tensor is in it (every config value but the seed, the name and the lane count; the env's
+    system, its parameters, interval, step limit, integrator and audit tolerance). Tensors — states, weights, the per-lane value table — are inputs of
     the graph, and only their shapes, dtypes and strides are guarded (checking every config
     constant on every call costs more than a 20-lane step's arithmetic); a new lane count
     compiles once more under the same key.
@@ -89,8 +93,7 @@ def _compiled_step(key: str, fullgraph: bool):
         private = types.FunctionType(fn.__code__.replace(), fn.__globals__, fn.__name__, fn.__defaults__,
                                      fn.__closure__)
         _COMPILED[key] = torch.compile(private, dynamic=False, fullgraph=fullgraph, recompile_limit=64,
-                                       options={"guard_filter_fn": torch.compiler.keep_tensor_guards_unsafe,
-                                                **COMPILE_OPTIONS})
+                                       options={"guard_filter_fn": _TENSOR_GUARDS, **COMPILE_OPTIONS})
     return _COMPILED[key]
 
 
@@ -120,7 +123,7 @@ class TrainingStep:
         >>> env = make_training_env(cfg, "cpu")
         >>> agent = build_agent(cfg, env.base_env.system, torch.Generator().manual_seed(0), "cpu")
         >>> step = TrainingStep(env, agent, cfg.trials)
-        >>> state, outcome = step(step.start())
+        >>> state, outcome, flags = step(step.start())
         >>> state.t.squeeze(-1).tolist(), outcome.violation.tolist()
         ([0.25, 0.25], [False, False])
     """
@@ -137,9 +140,13 @@ class TrainingStep:
             # the native interval is a node of the step's one graph; a torch interval runs between
             # two graphs, as the integrator is configured (see Integrator._torch_interval)
             whole = integrator.native is not None
-            system = self.transition.base.system
+            base = self.transition.base
+            system = base.system
             key = repr((lane_key(agent.cfg), f"{type(system).__module__}.{type(system).__qualname__}",
-                        str(self.device), integrator.backend, self.trials))
+                        repr(getattr(system, "params", None)), base.dt, base.max_steps, str(base.dtype),
+                        self.transition.constraint.tolerance, dataclasses.asdict(integrator.config),
+                        integrator.backend, getattr(integrator.native, "handle", None), str(self.device),
+                        self.trials))
             self._fn = functools.partial(_compiled_step(key, fullgraph=whole), self)
             log.info("training step: compiled, %s (%s interval)", "one graph" if whole else
                      "two graphs around the interval", integrator.backend)
@@ -162,17 +169,19 @@ class TrainingStep:
 
     # ---- one step ---------------------------------------------------------------------------
     @torch.no_grad()
-    def __call__(self, state: LaneState) -> tuple[LaneState, StepOutcome]:
+    def __call__(self, state: LaneState) -> tuple[LaneState, StepOutcome, tuple[bool, bool, bool]]:
+        """One step: the next state, what happened, and ``(any done, any ended, any violation)``."""
         agent = self.agent
         # CACLA draws the next action's noise (it acts after its update); SARSA its choice at s'
         new, outcome = self._fn(state, agent.draws(state.t))
-        if agent.chooses_next_action_first and outcome.flags()[0]:
+        flags = outcome.flags()  # (the step's one device sync)
+        if agent.chooses_next_action_first and flags[0]:
             # SARSA: lanes just reset act anew at their start state; the draws come only from
             # the blocks that have such a lane, as each block alone would draw
             with agent.drawing_for(outcome.done):
                 fresh = agent.act(new.x, new.phi, agent.level(new.trial), agent.draws(new.t))
             new = new._replace(action=torch.where(outcome.done, fresh, new.action))
-        return new, outcome
+        return new, outcome, flags
 
     def _step(self, state: LaneState, draws: tuple[torch.Tensor, ...]) -> tuple[LaneState, StepOutcome]:
         agent = self.agent
