@@ -215,12 +215,8 @@ class NativeRK4:
 
     def run(self, x: torch.Tensor, prepared: torch.Tensor):
         """The C loop itself: ``(x_out, hit, hit_time)`` for float64 CPU inputs."""
-        x, q = x.contiguous(), prepared.contiguous()
-        n = x.shape[0]
-        x_out = torch.empty_like(x)
-        hit = torch.empty(n, dtype=torch.bool)
-        hit_time = torch.empty(n, dtype=torch.float64)
-        self._fn(n, x.data_ptr(), q.data_ptr(), self._constants.data_ptr(), self.duration, self.substeps,
+        x, q, (x_out, hit, hit_time) = x.contiguous(), prepared.contiguous(), _outputs(x)
+        self._fn(x.shape[0], x.data_ptr(), q.data_ptr(), self._constants.data_ptr(), self.duration, self.substeps,
                  x_out.data_ptr(), hit.data_ptr(), hit_time.data_ptr())
         return x_out, hit, hit_time
 
@@ -270,11 +266,8 @@ class NativeDopri5:
 
     def run(self, x: torch.Tensor, prepared: torch.Tensor):
         """The C loop itself: ``(x_out, hit, hit_time)``; ``RuntimeError`` if a step size collapsed."""
-        x, q = x.contiguous(), prepared.contiguous()
+        x, q, (x_out, hit, hit_time) = x.contiguous(), prepared.contiguous(), _outputs(x)
         n = x.shape[0]
-        x_out = torch.empty_like(x)
-        hit = torch.empty(n, dtype=torch.bool)
-        hit_time = torch.empty(n, dtype=torch.float64)
         status = self._fn(n, x.data_ptr(), q.data_ptr(), self._constants.data_ptr(), self.duration, self.rtol,
                           self.atol, self.max_attempts, x_out.data_ptr(), hit.data_ptr(), hit_time.data_ptr(),
                           self._attempts)
@@ -293,6 +286,12 @@ class NativeDopri5:
     def mean_attempts(self) -> float:
         """Step attempts per lane in the last interval, averaged over the lanes."""
         return int(self._attempts[1]) / self._lanes
+
+
+def _outputs(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Fresh contiguous ``(x_out, hit, hit_time)`` buffers for a kernel run on ``x`` ``(N, n)``."""
+    n = x.shape[0]
+    return x.new_empty(x.shape), torch.empty(n, dtype=torch.bool), torch.empty(n, dtype=torch.float64)
 
 
 def _call(kernel, x: torch.Tensor, prepared: torch.Tensor) -> IntervalResult:
