@@ -83,10 +83,10 @@ def _compiled_step(key: str, fullgraph: bool):
     Dynamo keys its cache on the code object; each ``key`` gets a private copy of the code, so
     a graph is reused only by steps with the same key: everything the step reads that is not a
     tensor is in it (every config value but the seed, the name and the lane count; the env's
-    system, its parameters, interval, step limit, integrator and audit tolerance). Tensors — states, weights, the per-lane value table — are inputs of
-    the graph, and only their shapes, dtypes and strides are guarded (checking every config
-    constant on every call costs more than a 20-lane step's arithmetic); a new lane count
-    compiles once more under the same key.
+    system, its parameters, interval, step limit, integrator and audit tolerance). Tensors —
+    states, weights, the per-lane value table — are inputs of the graph, and only their shapes,
+    dtypes and strides are guarded (checking every config constant on every call costs more
+    than a 20-lane step's arithmetic); a new lane count compiles once more under the same key.
     """
     if key not in _COMPILED:
         fn = TrainingStep._step
@@ -104,14 +104,15 @@ def any_lane(mask: torch.Tensor) -> bool:
 
 
 class TrainingStep:
-    """``state -> (state, outcome)`` for the lanes of one env, eager or compiled.
+    """``state -> (state, outcome, flags)`` for the lanes of one env, eager or compiled.
 
     Args:
         env: the experiment's constrained env (:func:`safe_rl.training.loop.make_training_env`).
         agent: its learner.
         trials: trials per lane; a lane stops learning after that many (it keeps stepping
             until every lane of the env has finished).
-        compile: run the step as one ``torch.compile`` graph where the integrator allows.
+        compile: run the step under ``torch.compile`` (one graph with a native interval, two
+            around a torch interval).
 
     Examples:
         >>> import torch
