@@ -1,9 +1,8 @@
 # CACLA on the cart-pole swing-up (issue 4): the agent picks the damping gain w of the
 # energy-pumping law F = clip(-(w·v + a)/b), which makes the CLF
 # L = ½k_E·E² + ½k_v·v² + ½k_x·x² fall as L̇ = -w·v² (safe_rl/systems/cart_pole.py). Every w keeps
-# L from rising wherever |F| <= 20 N allows it (so far: everywhere along every trajectory), and with
-# it the cart inside |x| < 1 m; small w swings the cart wide and pumps hard, large w
-# pumps gently. Constant w: 36.1 s at w = 0.1, 10.56 s at the best w = 0.86, 20.4 s at w = 4
+# L from rising on the whole start level set (|F| <= 25 N is proved enough there), and with it the
+# cart inside |x| < 1 m; small w swings the cart wide and pumps hard, large w pumps gently. Constant w: 36.1 s at w = 0.1, 10.56 s at the best w = 0.86, 20.4 s at w = 4
 # (`safe-rl bound --system cart_pole`).
 name: cart_pole
 algorithm: cacla

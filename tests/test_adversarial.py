@@ -20,15 +20,11 @@ from safe_rl.integration.integrator import IntegratorConfig
 
 SYSTEMS = ["pendulum", "double_integrator", "cart_pole"]
 ADVERSARIES = ["nan", "inf", "huge", "subnormal", "alternating", "uniform"]
-#: (system, mode, start) where rises were measured. Both are the cart-pole from states of its
-#: start's level set away from the start (from the start itself: none, either mode):
-#: - parameter mode: its damping-gain family let L rise in 1 of 384 lane-steps here and 33 of
-#:   46 080 at the larger budget;
-#: - filtered torque mode: 18 of 46 080 at the larger budget. Replayed by a tight scipy solve,
-#:   every one of them crosses states where no force within ±20 N keeps L̇ ≤ 0 (the filter is
-#:   infeasible inside the interval, although feasible at its start, where ``filter_infeasible``
-#:   is evaluated): the force bound, not the filter, fails there.
-KNOWN_UNSAFE = {("cart_pole", "parameter", "level_set"), ("cart_pole", "torque", "level_set")}
+#: (system, mode, start) where rises were measured: none. (With a 20 N force bound the cart-pole
+#: from states of its level set rose in 33 of 46 080 lane-steps in parameter mode and 18 of 46 080 in
+#: filtered torque mode, each through states where no admissible force existed; the 25 N default is
+#: proved to leave none, :mod:`safe_rl.systems.cart_pole_feasibility`.)
+KNOWN_UNSAFE: set[tuple[str, str, str]] = set()
 
 
 def _actions(adversary: str, lanes: int, step: int, low: float, high: float, gen: torch.Generator):
@@ -78,6 +74,7 @@ def _run(system: str, mode: str, start: str, adversary: str, lanes: int, steps: 
         td, td_next = env.step_and_maybe_reset(td)
         nxt = td["next"]
         violations += int(nxt["lyapunov_violation"].sum())
+        assert not nxt["outside_certified_set"].any()  # every state sampled lies in the certified set
         if "filter_infeasible" in nxt.keys():
             infeasible += int(nxt["filter_infeasible"].sum())
         assert torch.isfinite(nxt["observation"]).all()
@@ -115,8 +112,8 @@ def test_no_lyapunov_rise_under_any_adversary_long(system, mode, start):
     assert violations == 0 and infeasible == 0
 
 
-#: lanes and steps per adversary of the long check: 6 adversaries x the 10 cases the claim covers
-#: x 2048 lanes x 42 steps = 5.2 M lane-steps
+#: lanes and steps per adversary of the long check: 6 adversaries x the 12 cases (3 systems x 2
+#: modes x 2 starts) x 2048 lanes x 42 steps = 6.2 M lane-steps
 LONG_LANES, LONG_STEPS = 2048, 42
 
 
@@ -124,7 +121,8 @@ LONG_LANES, LONG_STEPS = 2048, 42
 def test_five_million_adversarial_lane_steps_without_a_rise():
     """Every system x mode x start the claim covers, every adversary: ≥ 5 million lane-steps, 0 rises.
 
-    The combinations of ``KNOWN_UNSAFE`` are left out (the quick check runs them as strict xfails).
+    Combinations of ``KNOWN_UNSAFE`` (none at present) are left out: the quick check runs them as
+    strict xfails.
     """
     lane_steps = 0
     for system in SYSTEMS:

@@ -75,9 +75,13 @@ def test_native_dopri5_equals_torch_dopri5_to_rounding(params, tolerances):
     assert torch.equal(a.hit, b.hit) and a.attempts == b.attempts
     assert torch.allclose(a.x, b.x, atol=1e-12, rtol=0)
     assert torch.allclose(a.hit_time, b.hit_time, atol=1e-12, rtol=0)
-    # a step size that collapses (a non-finite state) is an error, not a hang
-    with pytest.raises(RuntimeError, match="step size collapsed"):
-        c_dp(torch.full((2, 2), math.nan, dtype=torch.float64), w[:2])
+    # a non-finite state ends NaN at once, in both
+    bad = torch.tensor([[math.nan, 0.0], [0.0, math.inf], [-math.inf, 0.0], [3.0, 0.0]], dtype=torch.float64)
+    a, b = torch_dp(bad, w[:4]), c_dp(bad, w[:4])
+    for r in (a, b):
+        assert torch.isnan(r.x[:3]).all() and torch.isfinite(r.x[3]).all() and not r.hit[:3].any()
+    assert a.attempts == b.attempts < 100
+    assert torch.allclose(a.x[3], b.x[3], atol=1e-12, rtol=0)
 
 
 def test_native_end_times_agree_with_scipy():

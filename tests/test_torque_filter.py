@@ -156,8 +156,8 @@ def _cart_pole_level_set(n: int, seed: int = 0):
     return cp, x[cp.lyapunov(x) <= cp.lyapunov(cp.start_state(1))][:n]
 
 
-def test_the_blended_filter_is_admissible_wherever_the_interval_is_not_empty():
-    """L̇ ≤ 0 at every sampled state of the cart-pole's level set, for any nominal force (the proof, sampled)."""
+def test_the_blended_filter_is_admissible_on_the_whole_level_set():
+    """L̇ ≤ 0 at every sampled state of the cart-pole's level set, for any nominal force (the proofs, sampled)."""
     cp, x = _cart_pole_level_set(4000)
     flt = CLFFilteredTorque(cp, alpha=0.0, band=cp.filter_band)
     gen = torch.Generator().manual_seed(1)
@@ -166,9 +166,8 @@ def test_the_blended_filter_is_admissible_wherever_the_interval_is_not_empty():
         info = flt.intervention(x, nominal.to(torch.float64))
         lf, lg = cp.lie_derivatives(x)
         rate = lf.unsqueeze(-1) + lg * info["applied"]
-        ok = info["feasible"]
-        assert ok.float().mean() > 0.9
-        assert (rate[ok] <= 1e-12).all()
+        assert info["feasible"].all()  # the force bound is proved sufficient on the level set
+        assert (rate <= 1e-12).all()
         assert (info["applied"].abs() <= cp.params.force_max + 1e-12).all()
 
 

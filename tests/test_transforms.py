@@ -202,22 +202,27 @@ def test_violation_check_near_the_separatrix(config, safe):
 
 
 @pytest.mark.parametrize("system", ["pendulum", "double_integrator", "cart_pole"])
+@pytest.mark.parametrize("method", ["rk4", "dopri5"])
 @pytest.mark.parametrize("native", [False, True])
-def test_audit_fails_closed_on_non_finite_states(system, native):
-    """A NaN or infinite state handed to the stateless env is flagged, never passed as safe."""
+def test_audit_fails_closed_on_non_finite_states(system, method, native):
+    """A NaN, infinite or overflowing state handed to the stateless env is flagged, never passed as
+    safe, and outside the certified set; dopri5 ends such lanes NaN at once (before, it spent its
+    100 000 attempts and raised)."""
     import safe_rl
 
-    cfg = IntegratorConfig(method="rk4", substeps=40, chunk=40, native=native and system == "pendulum")
-    env = safe_rl.make_env(system, num_envs=4, integrator=cfg)
+    cfg = IntegratorConfig(method=method, substeps=40, chunk=40, native=native and system == "pendulum")
+    env = safe_rl.make_env(system, num_envs=5, integrator=cfg)
     td = env.reset()
     obs = td["observation"].clone()
     obs[1, 0] = math.nan
     obs[2, -1] = math.inf
     obs[3, 0] = -math.inf
+    obs[4, -1] = 1e300  # finite, but its derivative overflows
     td["observation"] = obs
-    td["action"] = torch.full((4, 1), env.base_env.system.param_high, dtype=torch.float64)
+    td["action"] = torch.full((5, 1), env.base_env.system.param_high, dtype=torch.float64)
     out = env.step(td)["next"]
-    assert out["lyapunov_violation"].squeeze(-1).tolist() == [False, True, True, True]
+    assert out["lyapunov_violation"].squeeze(-1).tolist() == [False, True, True, True, True]
+    assert out["outside_certified_set"].squeeze(-1).tolist() == [False, True, True, True, True]
 
 
 def test_training_stops_with_the_lane_of_a_non_finite_state():

@@ -67,7 +67,8 @@ def integrate_dopri5(rhs: Rhs, x0: torch.Tensor, w: torch.Tensor, duration: floa
         event: optional goal event ``(N, n) -> (N,)``, ``≤ 0`` inside the goal.
         rtol, atol: error tolerances (MATLAB's ode45 defaults are 1e-3 and 1e-6).
         h0: optional first step size per lane ``(N, 1)``, e.g. ``next_h`` of the last interval.
-        max_attempts: guard against a collapsing step size; exceeded raises ``RuntimeError``.
+        max_attempts: guard against a collapsing step size; exceeded raises ``RuntimeError``. A
+            lane whose state or derivative is not finite is not integrated: it ends NaN at once.
         attempt_fn: optional compiled ``functools.partial(dopri5_attempt, rhs, event, rtol, atol)``.
     """
     t = torch.zeros(x0.shape[0], 1, dtype=x0.dtype, device=x0.device)
@@ -75,7 +76,11 @@ def integrate_dopri5(rhs: Rhs, x0: torch.Tensor, w: torch.Tensor, duration: floa
     x = x0
     k1 = rhs(x, w)
     g0 = event(x).unsqueeze(-1) if event is not None else None
-    active = torch.ones_like(t, dtype=torch.bool)
+    # a lane whose state or derivative is not finite cannot be integrated by any step size: its end
+    # state is NaN at once (the audit fails closed on it) instead of attempts until max_attempts
+    finite = (torch.isfinite(x).all(-1, keepdim=True) & torch.isfinite(k1).all(-1, keepdim=True))
+    active = finite.clone()
+    x = torch.where(finite, x, torch.full_like(x, float("nan")))
     hit = torch.zeros_like(active)
     x_hit, t_hit = x, torch.full_like(t, duration)
     fn = attempt_fn or (lambda *a: dopri5_attempt(rhs, event, rtol, atol, *a))

@@ -98,6 +98,16 @@ class ControlAffineSystem(ABC):
         lg = (grad.unsqueeze(-2) @ self.g(x)).squeeze(-2)
         return lf, lg
 
+    @property
+    def certified_level(self) -> float:
+        """``L(start)``: the safety claims cover every state with ``L ≤`` this level.
+
+        The start's level set is where every trial lives (``L`` never rises), and where the
+        adversarial tests sample their states; the audit flags a step that begins outside it
+        (``outside_certified_set``). A system whose claims cover a larger set overrides this.
+        """
+        return float(self.lyapunov(self.start_state(1)).reshape(-1)[0])
+
     def in_safe_region(self, x: torch.Tensor) -> torch.Tensor:
         """The CLF's goal region, where ``L`` no longer has to descend (``L ≤ 0``)."""
         return self.lyapunov(x) <= 0

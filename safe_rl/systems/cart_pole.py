@@ -30,11 +30,20 @@ parameter ``w = k_δ``:
 which gives ``L̇ = −w·ẋ²`` wherever the force bound is not active; clipped, it is the closest
 force in the admissible interval (:func:`~safe_rl.systems.clf_interval.admissible_interval`),
 so ``L̇ ≤ 0`` wherever that interval is non-empty. Small ``w`` lets the cart swing wide and
-pump hard; large ``w`` damps the cart and pumps gently. Where the interval is empty (the
-force bound cannot hold ``L``), the law falls back to the force that decreases ``L`` the most,
-and :meth:`CartPole.descent_feasible` reports it; the env's audit would count any rise.
-(Bounding ``|a/b|`` over the whole level set gives a force far above the peak the law uses:
-with the defaults, 20 N against a measured peak of about 14 N on every trajectory tested.)
+pump hard; large ``w`` damps the cart and pumps gently.
+
+**The force bound is certified.** The interval is non-empty at ``x`` exactly when ``ẋ = 0`` or
+``sign(ẋ)·a/b ≤ F_max`` (``b > 0`` on the level set). The requirement
+``sup sign(ẋ)·a/b`` over the start's level set is about 22.56 N with these constants; the
+default ``F_max = 25 N`` is *proved* sufficient on the whole level set by
+:func:`~safe_rl.systems.cart_pole_feasibility.certify_descent_feasible` (interval branch and
+bound, 0.1 s), and the constructor runs that proof for any constants,
+refusing a force bound it cannot prove. So from any state with ``L ≤ L(start)`` both the
+parameter-mode law and the filtered torque (``α = 0``) keep ``L̇ ≤ 0``: the level set is
+invariant and ``filter_infeasible`` never occurs on it. (With 20 N the proof is refuted: at
+``(0.125, 0.225, 1.963, 11.07)``, inside the level set, no admissible force exists.) Outside the level
+set the law falls back to the force that decreases ``L`` the most, and
+:meth:`CartPole.descent_feasible` reports where the interval is empty.
 
 The goal is the sublevel set ``{L ≤ goal_level}``: with the cart nearly at rest and centred,
 the pole's energy within ``√(2·goal_level)·E₀`` of the upright orbit, where a local
@@ -50,6 +59,7 @@ from dataclasses import dataclass
 import torch
 
 from safe_rl.systems.base import ControlAffineSystem
+from safe_rl.systems.cart_pole_feasibility import FeasibilityCertificate, certify_descent_feasible
 from safe_rl.systems.clf_interval import admissible_interval
 from safe_rl.systems.params import require_positive, require_positive_int, resolve_params
 
@@ -65,8 +75,9 @@ class CartPoleParams:
     #: distance from the pivot to the pole's point mass
     pole_length: float = 0.5
     gravity: float = 9.81
-    #: force bound |F| ≤ force_max (newtons)
-    force_max: float = 20.0
+    #: force bound |F| ≤ force_max (newtons); the constructor proves it keeps L from rising on the
+    #: whole start level set (the requirement is about 22.56 N with the other defaults)
+    force_max: float = 25.0
     #: the cart must stay in |x| < track_half_length (the CLF's level set guarantees it)
     track_half_length: float = 1.0
     #: ρ > 1 in k_v = ρ·(M+m)/E₀: larger damps the cart harder (and keeps b further from 0)
@@ -94,6 +105,18 @@ class CartPoleParams:
             raise ValueError(f"gain_low must be below gain_high, got {self.gain_low!r} >= {self.gain_high!r}")
 
 
+#: work bound of the constructor's proof (about 1.5 s here; the defaults need 0.2 M boxes)
+CERTIFICATE_BOXES = 4_000_000
+_CERTIFICATES: dict[CartPoleParams, FeasibilityCertificate] = {}
+
+
+def _certificate(system: CartPole) -> FeasibilityCertificate:
+    """The system's force-bound proof, computed once per set of constants."""
+    if system.params not in _CERTIFICATES:
+        _CERTIFICATES[system.params] = certify_descent_feasible(system, max_boxes=CERTIFICATE_BOXES)
+    return _CERTIFICATES[system.params]
+
+
 class CartPole(ControlAffineSystem):
     """The cart-pole swing-up with the energy CLF and damping-gain family (see the module).
 
@@ -114,9 +137,9 @@ class CartPole(ControlAffineSystem):
     periods = (None, None, 2 * math.pi, None)
     param_unit = 1.0
     #: ``L_g L = ẋ·b`` changes sign whenever the cart turns, and the exact projection of a raw
-    #: force onto ``L̇ ≤ 0`` jumps there; the blended filter is continuous (measured: with the exact
-    #: projection L rose in 737 of 1920 random-force lane-steps at RK4 × 40 and dopri5 stalled;
-    #: with this band, 0 rises under dopri5, largest rise 1.4e-7)
+    #: force onto ``L̇ ≤ 0`` jumps there; the blended filter is continuous (measured by
+    #: ``benchmarks/filter_random_torques.py``: with the exact projection L rose in 728 of 1920
+    #: random-force lane-steps at RK4 × 40 and dopri5 stalls; with this band, 0 under dopri5)
     filter_band = 1.0
 
     def __init__(self, params: CartPoleParams | None = None, **overrides: float) -> None:
@@ -138,6 +161,14 @@ class CartPole(ControlAffineSystem):
         rate_box = 1.25 * math.sqrt(4 * p.gravity / p.pole_length)
         self.feature_box = ((-self.cart_bound, self.cart_bound), (-velocity_bound, velocity_bound),
                             (-math.pi, math.pi), (-rate_box, rate_box))
+        #: the proof that ``force_max`` keeps ``L`` from rising on ``{L ≤ L(start)}`` (see the module)
+        self.certificate = _certificate(self)
+        if not self.certificate.proved:
+            found = (f"; no admissible force at {tuple(round(z, 4) for z in self.certificate.counterexample)}"
+                     if self.certificate.counterexample else "")
+            raise ValueError(f"force_max = {p.force_max!r} N cannot be proved to keep L from rising on the start's "
+                             f"level set (states there need at least {self.certificate.largest_need:.2f} N{found}); "
+                             f"raise force_max")
 
     # ---- dynamics ------------------------------------------------------------------------------
     def _drift_terms(self, th: torch.Tensor, om: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

@@ -12,6 +12,9 @@ goal region (``L ≤ 0``) ``L`` must not rise; inside it, ``L`` may rise up to t
 boundary (the pendulum's dissipation law bleeds excess energy there). The audit fails closed:
 a non-finite state (before or after), applied action or ``L`` counts as a violation, since
 nothing can be certified about it (the env is stateless, so a caller can hand it any state).
+A step that starts outside the set the safety claims cover (``L(s)`` above the system's
+``certified_level``, the start's level set) is flagged ``outside_certified_set``: it is still
+mapped and audited, but no guarantee speaks for it.
 """
 
 from __future__ import annotations
@@ -26,7 +29,7 @@ from safe_rl.systems.base import ControlAffineSystem
 
 #: keys written into every ``next`` tensordict (and at reset)
 AUDIT_KEYS = ("lyapunov_before", "lyapunov", "lyapunov_decrease", "lyapunov_violation",
-              "action_corrected", "applied_param")
+              "action_corrected", "applied_param", "outside_certified_set")
 
 
 def sanitize_param(action: torch.Tensor, low: float, high: float, fallback: float):
@@ -78,6 +81,7 @@ class LyapunovConstraint(Transform):
         super().__init__(in_keys=[], out_keys=[], in_keys_inv=[action_key], out_keys_inv=[action_key])
         self.system = system
         self.tolerance = float(tolerance)
+        self.certified_level = float(system.certified_level)
         self.action_key = action_key
         self.observation_key = observation_key
 
@@ -105,10 +109,16 @@ class LyapunovConstraint(Transform):
         # fails closed: a NaN L, a non-finite state or applied action is a violation too
         descended = l_after <= torch.clamp_min(l_before, 0.0) + self.tolerance  # False for NaN
         finite = (torch.isfinite(state).all(-1, keepdim=True) & torch.isfinite(next_state).all(-1, keepdim=True)
-                  & torch.isfinite(applied).all(-1, keepdim=True))
+                  & torch.isfinite(applied).all(-1, keepdim=True) & torch.isfinite(l_before)
+                  & torch.isfinite(l_after))  # an overflowing L (inf ≤ inf) certifies nothing either
         violation = ~(descended & finite)
         return {"lyapunov_before": l_before, "lyapunov": l_after, "lyapunov_decrease": l_before - l_after,
-                "lyapunov_violation": violation, "action_corrected": corrected, "applied_param": applied}
+                "lyapunov_violation": violation, "action_corrected": corrected, "applied_param": applied,
+                "outside_certified_set": self._outside(l_before)}
+
+    def _outside(self, lyapunov: torch.Tensor) -> torch.Tensor:
+        """``L`` above the certified level, or not finite: the claims do not cover the state."""
+        return ~(torch.isfinite(lyapunov) & (lyapunov <= self.certified_level + self.tolerance))
 
     # ---- forward: audit the step ------------------------------------------------------------
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
@@ -131,7 +141,7 @@ class LyapunovConstraint(Transform):
         invalid = ~(torch.isfinite(lyap) & torch.isfinite(state).all(-1, keepdim=True))  # fails closed
         return {"lyapunov_before": lyap, "lyapunov": lyap, "lyapunov_decrease": torch.zeros_like(lyap),
                 "lyapunov_violation": invalid, "action_corrected": false,
-                "applied_param": torch.zeros_like(lyap)}
+                "applied_param": torch.zeros_like(lyap), "outside_certified_set": self._outside(lyap)}
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Outside an env (e.g. on stored data) the transform only sanitizes the action."""
@@ -156,7 +166,7 @@ class LyapunovConstraint(Transform):
         dev, dt = obs.device, obs.dtype
         for key in ("lyapunov_before", "lyapunov", "lyapunov_decrease", "applied_param"):
             observation_spec[key] = Unbounded(shape, dtype=dt, device=dev)
-        for key in ("lyapunov_violation", "action_corrected"):
+        for key in ("lyapunov_violation", "action_corrected", "outside_certified_set"):
             observation_spec[key] = Categorical(2, shape, dtype=torch.bool, device=dev)
         return observation_spec
 

@@ -29,7 +29,8 @@ static const double DP_E[7] = {71.0 / 57600, 0.0, -71.0 / 16695, 71.0 / 1920, -1
                                22.0 / 525, -1.0 / 40};
 
 /* Integrate n lanes over [0, duration] with each lane's q held. Returns 0, or -1 if a lane
- * needed more than max_attempts step attempts (the step size collapsed). attempts_out[0]: the
+ * needed more than max_attempts step attempts (the step size collapsed). A lane whose state or
+ * first derivative is not finite is not integrated: its end state is NaN (no attempts). attempts_out[0]: the
  * largest number of attempts of any lane (the batched loop's count); attempts_out[1]: their sum. */
 int64_t safe_rl_dopri5_interval(int64_t n, const double *x0, const double *q, const double *c,
                                 double duration, double rtol, double atol, int64_t max_attempts,
@@ -43,6 +44,14 @@ int64_t safe_rl_dopri5_interval(int64_t n, const double *x0, const double *q, co
         double t = 0.0, h = duration / 4, t_hit = duration;
         int hit = 0;
         rhs(c, x, ql, k[0]);
+        int finite = 1;
+        for (int i = 0; i < STATE_DIM; i++) finite = finite && isfinite(x[i]) && isfinite(k[0][i]);
+        if (!finite) {  /* a state no step size can integrate: NaN out, not an endless loop */
+            for (int i = 0; i < STATE_DIM; i++) x_out[lane * STATE_DIM + i] = NAN;
+            hit_out[lane] = 0;
+            time_out[lane] = duration;
+            continue;
+        }
         double g0 = event(c, x);
         int64_t attempts = 0;
         int active = 1;
