@@ -18,6 +18,8 @@ BAD_CONFIGS = [
     ("system_params: {mass: .nan}\n", "system_params.mass"),
     ("system_params: {mass: [1, 2]}\n", "system_params.mass"),
     ("system_params: [1, 2]\n", "system_params"),
+    ("system: cart_pole\nsystem_params: {force_max: 20.0}\nrbf: {centers: [3, 3, 5, 3]}\n",
+     "cannot be proved to keep L from rising"),
     ("system: nowhere\n", "system"),
     ("algorithm: ppo\n", "algorithm"),
     ("runs: 0\n", "runs"),

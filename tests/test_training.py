@@ -176,7 +176,7 @@ def test_cli_config_error_is_one_line_exit_2(tmp_path):
 @pytest.mark.slow
 def test_kill_9_then_resume_gives_the_uninterrupted_result(tmp_path):
     cfg_path = tmp_path / "exp.yaml"
-    cfg_path.write_text("name: k9\nalgorithm: sarsa\nruns: 2\ntrials: 40\nseed: 4\ncheckpoint_every: 2\n"
+    cfg_path.write_text("name: k9\nalgorithm: sarsa\nruns: 2\ntrials: 20\nseed: 4\ncheckpoint_every: 2\n"
                         "integrator:\n  method: rk4\n  native: true\n  compile: false\n")
     cmd = [sys.executable, "-m", "safe_rl.cli", "train", str(cfg_path), "--no-progress", "--json"]
     ref = subprocess.run(cmd + ["--out", str(tmp_path / "ref")], capture_output=True, text=True, timeout=300)

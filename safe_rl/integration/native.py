@@ -325,14 +325,23 @@ def _register(kernel, settings: tuple) -> int:
     return _HANDLES[key]
 
 
-@torch.library.custom_op("safe_rl::native_interval", mutates_args=(), device_types="cpu")
-def native_interval(x: torch.Tensor, prepared: torch.Tensor, handle: int
-                    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def _native_interval_cpu(x: torch.Tensor, prepared: torch.Tensor, handle: int
+                         ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """The ``run`` of the native kernel ``handle`` as a torch operator (for ``torch.compile``)."""
     return _KERNELS[handle].run(x, prepared)
 
 
-@native_interval.register_fake
 def _native_interval_shapes(x, prepared, handle):
     n = x.shape[0]
     return x.new_empty(x.shape), x.new_empty(n, dtype=torch.bool), x.new_empty(n)  # (run returns contiguous)
+
+
+# Registered on the dispatcher directly (schema, CPU kernel, shape function) rather than through
+# ``torch.library.custom_op``, whose Python wrappers (autograd, redispatch) cost about 60 µs per call
+# here; the operator is functional (no aliasing in its schema) and has no gradient (training runs
+# under ``no_grad``).
+_LIBRARY = torch.library.Library("safe_rl", "DEF")
+_LIBRARY.define("native_interval(Tensor x, Tensor prepared, int handle) -> (Tensor, Tensor, Tensor)")
+_LIBRARY.impl("native_interval", _native_interval_cpu, "CPU")
+torch.library.register_fake("safe_rl::native_interval", _native_interval_shapes, lib=_LIBRARY)
+native_interval = torch.ops.safe_rl.native_interval
