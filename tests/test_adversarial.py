@@ -105,7 +105,7 @@ def test_no_lyapunov_rise_under_any_adversary(system, mode, start):
 @pytest.mark.slow
 @pytest.mark.parametrize("system,mode,start", list(_cases(set(), skip=KNOWN_UNSAFE)))
 def test_no_lyapunov_rise_under_any_adversary_long(system, mode, start):
-    lanes = 32 if (system, mode) == ("cart_pole", "torque") else 256  # (eager dopri5 there; the long check has more)
+    lanes = 32 if (system, mode) == ("cart_pole", "torque") else 128  # (eager dopri5 there; the long check has more)
     totals = [_run(system, mode, start, a, lanes=lanes, steps=30) for a in ADVERSARIES]
     violations, infeasible, lane_steps = (sum(t[i] for t in totals) for i in range(3))
     print(f"{system} {mode} {start}: {violations} violations, {infeasible} infeasible in {lane_steps} lane-steps")

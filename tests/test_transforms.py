@@ -225,6 +225,20 @@ def test_audit_fails_closed_on_non_finite_states(system, method, native):
     assert out["outside_certified_set"].squeeze(-1).tolist() == [False, True, True, True, True]
 
 
+def test_a_training_step_from_outside_the_certified_set_counts_as_a_violation():
+    from safe_rl.training import ExperimentConfig
+    from safe_rl.training.loop import _Run
+
+    cfg = ExperimentConfig(algorithm="cacla", system="double_integrator", runs=3, trials=2)
+    cfg.integrator.compile = False
+    run = _Run(cfg, "cpu")
+    obs = run.lanes.x.clone()
+    obs[1] = 3.0 * obs[1]  # L nine times L(start): finite, descending, but outside the start's level set
+    _, out, (_, _, any_violation) = run.step_fn(run.lanes._replace(x=obs))
+    assert any_violation and out.violation.tolist() == [False, True, False]
+    assert not out.not_finite.any()  # counted, not a reason to stop
+
+
 def test_training_stops_with_the_lane_of_a_non_finite_state():
     from safe_rl.training import ExperimentConfig, NonFiniteStateError
     from safe_rl.training.loop import _Run
