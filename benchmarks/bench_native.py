@@ -4,7 +4,9 @@ Every kernel integrates the same 20 lanes of the pendulum along training-like tr
 (constant ``w`` from 0.05 to 2 ·u_max from the start state, a lane back at the start when it
 reaches the goal), in the same process; the script prints microseconds per lane-interval,
 stage evaluations per lane-interval (dopri5: step attempts per lane × 6) and each
-kernel's ratio to RK4 × 40. End-time accuracy of each method: ``docs/speed.md``.
+kernel's ratio to RK4 × 40, then what calling RK4 × 40 through the torch operator
+``safe_rl::native_interval`` (as a compiled training step does) adds to calling the C loop
+directly. End-time accuracy of each method: ``docs/speed.md``.
 
     python benchmarks/bench_native.py [--lanes 20] [--intervals 400]
 """
@@ -57,6 +59,24 @@ def main() -> None:
         print(f"{name:38s} {us:7.2f} µs per lane-interval  {evals:6.1f} stage evaluations per lane-interval  "
               f"{us / base:.2f}x rk4 x 40")
     print(f"({args.lanes} lanes, {args.intervals} intervals each, one thread)")
+    # what a compiled training step pays to reach the kernel: the operator safe_rl::native_interval
+    rk4 = kernels["rk4 x 40"]
+    x, q = p.start_state(args.lanes), p.prepare_param(w)
+    direct = _best_call(lambda: rk4.run(x, q))
+    through = _best_call(lambda: torch.ops.safe_rl.native_interval(x, q, rk4.handle))
+    print(f"rk4 x 40, {args.lanes} lanes: the C loop called directly {direct:.1f} µs, through the operator "
+          f"safe_rl::native_interval {through:.1f} µs (dispatch {through - direct:.1f} µs)")
+
+
+def _best_call(fn, calls: int = 2000, repeats: int = 5) -> float:
+    """The fastest of ``repeats`` means over ``calls`` calls, in µs."""
+    best = float("inf")
+    for _ in range(repeats):
+        start = time.perf_counter()
+        for _ in range(calls):
+            fn()
+        best = min(best, (time.perf_counter() - start) / calls)
+    return 1e6 * best
 
 
 if __name__ == "__main__":

@@ -42,12 +42,20 @@ def _actions(adversary: str, lanes: int, step: int, low: float, high: float, gen
 
 
 def _level_set_states(env, lanes: int, gen: torch.Generator) -> torch.Tensor:
-    """States sampled in the feature box with ``L ≤ L(start)`` (rejection sampling)."""
+    """States with ``L ≤ L(start)`` by rejection sampling: for the cart-pole from the box proved to
+    hold its whole level set, otherwise from the feature box (the pendulum's level set is every
+    state, so a box samples part of it)."""
+    from safe_rl.systems import CartPole
+    from safe_rl.systems.cart_pole_feasibility import enclosing_box
+
     system = env.base_env.system
     inner = getattr(system, "system", system)
-    level = float(inner.lyapunov(inner.start_state(1)))
-    low = torch.tensor([lo for lo, _ in inner.feature_box], dtype=torch.float64)
-    high = torch.tensor([hi for _, hi in inner.feature_box], dtype=torch.float64)
+    level = inner.certified_level
+    if isinstance(inner, CartPole):
+        low, high = enclosing_box(inner, level)
+    else:
+        low = torch.tensor([lo for lo, _ in inner.feature_box], dtype=torch.float64)
+        high = torch.tensor([hi for _, hi in inner.feature_box], dtype=torch.float64)
     found = []
     while sum(len(f) for f in found) < lanes:
         x = low + (high - low) * torch.rand(4096, len(low), dtype=torch.float64, generator=gen)
@@ -105,8 +113,10 @@ def test_no_lyapunov_rise_under_any_adversary(system, mode, start):
 @pytest.mark.slow
 @pytest.mark.parametrize("system,mode,start", list(_cases(set(), skip=KNOWN_UNSAFE)))
 def test_no_lyapunov_rise_under_any_adversary_long(system, mode, start):
-    lanes = 32 if (system, mode) == ("cart_pole", "torque") else 128  # (eager dopri5 there; the long check has more)
-    totals = [_run(system, mode, start, a, lanes=lanes, steps=30) for a in ADVERSARIES]
+    # the cart-pole's filtered torque runs the eager dopri5, whose cost is its step attempts, not its
+    # lanes: fewer steps there (the long check has more of everything)
+    lanes, steps = (96, 10) if (system, mode) == ("cart_pole", "torque") else (128, 30)
+    totals = [_run(system, mode, start, a, lanes=lanes, steps=steps) for a in ADVERSARIES]
     violations, infeasible, lane_steps = (sum(t[i] for t in totals) for i in range(3))
     print(f"{system} {mode} {start}: {violations} violations, {infeasible} infeasible in {lane_steps} lane-steps")
     assert violations == 0 and infeasible == 0

@@ -19,11 +19,12 @@ RK4 = IntegratorConfig(method="rk4", substeps=10, chunk=10, compile=False)
 
 def _states_in_level_set(cp: CartPole, n: int, seed: int = 0) -> torch.Tensor:
     """Samples of {L ≤ L(start)} (rejection from a box around it)."""
+    from safe_rl.systems.cart_pole_feasibility import enclosing_box
+
     gen = torch.Generator().manual_seed(seed)
-    level = float(cp.lyapunov(cp.start_state(1)))
-    box = torch.tensor([[-cp.cart_bound, cp.cart_bound], list(cp.feature_box[1]), [-math.pi, math.pi],
-                        list(cp.feature_box[3])], dtype=torch.float64)
-    x = box[:, 0] + torch.rand(40 * n, 4, generator=gen, dtype=torch.float64) * (box[:, 1] - box[:, 0])
+    level = cp.certified_level
+    low, high = enclosing_box(cp, level)  # holds the whole level set
+    x = low + torch.rand(60 * n, 4, generator=gen, dtype=torch.float64) * (high - low)
     return x[cp.lyapunov(x) <= level][:n]
 
 

@@ -148,12 +148,15 @@ def test_inside_the_goal_region_the_clf_may_rise_toward_zero_only():
 def _cart_pole_level_set(n: int, seed: int = 0):
     from safe_rl.systems import CartPole
 
+    from safe_rl.systems.cart_pole_feasibility import enclosing_box
+
     cp = CartPole()
     gen = torch.Generator().manual_seed(seed)
-    low = torch.tensor([lo for lo, _ in cp.feature_box], dtype=torch.float64)
-    high = torch.tensor([hi for _, hi in cp.feature_box], dtype=torch.float64)
-    x = low + (high - low) * torch.rand(8 * n, 4, dtype=torch.float64, generator=gen)
-    return cp, x[cp.lyapunov(x) <= cp.lyapunov(cp.start_state(1))][:n]
+    low, high = enclosing_box(cp, cp.certified_level)  # holds the whole level set (|θ̇| beyond the RBF box too)
+    x = low + (high - low) * torch.rand(60 * n, 4, dtype=torch.float64, generator=gen)
+    x = x[cp.lyapunov(x) <= cp.certified_level][:n]
+    assert len(x) == n
+    return cp, x
 
 
 def test_the_blended_filter_is_admissible_on_the_whole_level_set():

@@ -157,18 +157,23 @@ class CartPole(ControlAffineSystem):
         #: every state reached satisfies |x| ≤ cart_bound < track_half_length (L never rises)
         self.cart_bound = math.sqrt(2 * start_level / self.k_position)
         velocity_bound = math.sqrt(2 * start_level / self.k_velocity)
-        # |θ̇| at the bottom of the upright orbit is √(4g/l); the box pads it by a quarter
+        # the RBF grid's box: |θ̇| at the bottom of the upright orbit is √(4g/l), padded by a quarter
+        # (the level set itself reaches further, up to |θ̇| ≈ 13.9 with the defaults:
+        # cart_pole_feasibility.enclosing_box holds all of it)
         rate_box = 1.25 * math.sqrt(4 * p.gravity / p.pole_length)
         self.feature_box = ((-self.cart_bound, self.cart_bound), (-velocity_bound, velocity_bound),
                             (-math.pi, math.pi), (-rate_box, rate_box))
         #: the proof that ``force_max`` keeps ``L`` from rising on ``{L ≤ L(start)}`` (see the module)
         self.certificate = _certificate(self)
         if not self.certificate.proved:
-            found = (f"; no admissible force at {tuple(round(z, 4) for z in self.certificate.counterexample)}"
-                     if self.certificate.counterexample else "")
+            cert = self.certificate
+            if cert.counterexample:
+                why = (f"refuted: no admissible force at {tuple(round(z, 4) for z in cert.counterexample)}, inside "
+                       f"it (states there need at least {cert.largest_need:.2f} N)")
+            else:
+                why = f"not proved within the work bound of {CERTIFICATE_BOXES} boxes"
             raise ValueError(f"force_max = {p.force_max!r} N cannot be proved to keep L from rising on the start's "
-                             f"level set (states there need at least {self.certificate.largest_need:.2f} N{found}); "
-                             f"raise force_max")
+                             f"level set ({why}); raise force_max")
 
     # ---- dynamics ------------------------------------------------------------------------------
     def _drift_terms(self, th: torch.Tensor, om: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

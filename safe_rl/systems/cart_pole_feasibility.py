@@ -22,9 +22,13 @@ the level set ``Ω = {L ≤ L(start)}``, then the parameter-mode law and the fil
    halved along its widest side (relative to the first box). The proof is complete when no box
    is left. A box centre inside ``Ω`` where no admissible force exists is a counterexample and
    ends the search.
-3. **Rounding.** Interval bounds are computed in float64 rounded to nearest; each inequality is
-   required with a margin of ``1e-9`` (the quantities are of order 1–100, rounding errors of order
-   ``1e-13``), so rounding cannot turn a false inequality into a proved one.
+3. **Rounding.** Interval bounds are computed in float64 rounded to nearest, a chain of about
+   ten operations per bound, each off by at most one half-ulp of its operands: every bound is
+   within ``~1e-15`` of the magnitudes of the terms it sums. Each inequality is therefore required
+   with a margin of ``1e-12`` times those magnitudes (:data:`RELATIVE_MARGIN`; the sum of the terms'
+   largest absolute values), whatever the constants' scale, so rounding cannot turn a false
+   inequality into a proved one. The enclosing box's own rounding (about one ulp) is covered the
+   same way: the strict inequalities proved on it extend across that gap by continuity.
 
 Examples:
     >>> from safe_rl.systems import CartPole
@@ -43,8 +47,8 @@ import torch
 from safe_rl.systems import intervals
 from safe_rl.systems.intervals import Interval
 
-#: inequalities are required with this margin (see the module docstring, step 3)
-MARGIN = 1e-9
+#: each inequality is required with this margin relative to its terms' magnitudes (module docstring, step 3)
+RELATIVE_MARGIN = 1e-12
 
 
 @dataclass(frozen=True)
@@ -68,10 +72,15 @@ class FeasibilityCertificate:
     #: a state of the set where no admissible force exists, if one was found
     counterexample: tuple[float, ...] | None = None
 
+    @property
+    def verdict(self) -> str:
+        """``proved``, ``refuted`` (a counterexample was found) or ``undecided`` (the work bound was reached)."""
+        return "proved" if self.proved else ("refuted" if self.counterexample else "undecided")
+
     def __str__(self) -> str:
-        verdict = "proved" if self.proved else ("refuted" if self.counterexample else "undecided")
-        return (f"|F| <= {self.force:g} N keeps L from rising on L <= {self.level:.6g}: {verdict} "
-                f"({self.boxes} boxes; largest need found {self.largest_need:.4f} N)")
+        need = f"{self.largest_need:.4f} N" if math.isfinite(self.largest_need) else "none"
+        return (f"|F| <= {self.force:g} N keeps L from rising on L <= {self.level:.6g}: {self.verdict} "
+                f"({self.boxes} boxes; largest need found {need})")
 
 
 def enclosing_box(system, level: float) -> tuple[torch.Tensor, torch.Tensor]:
@@ -88,24 +97,38 @@ def enclosing_box(system, level: float) -> tuple[torch.Tensor, torch.Tensor]:
     return -high, high
 
 
+def _magnitude(iv: Interval) -> torch.Tensor:
+    return torch.maximum(iv.lo.abs(), iv.hi.abs())
+
+
 def _enclosures(system, force: float, lo: torch.Tensor, hi: torch.Tensor):
-    """Interval enclosures of ``(L, b, a − F·b, a + F·b)`` over boxes ``[lo, hi]`` of shape ``(N, 4)``."""
+    """Over boxes ``[lo, hi]`` of shape ``(N, 4)``: interval enclosures of ``(L, b, a − F·b, a + F·b)``
+    and, for each, the sum of its terms' largest magnitudes (the scale of its rounding error)."""
     p = system.params
     pos, v, th, om = (Interval(lo[:, i], hi[:, i]) for i in range(4))
     s, c = intervals.sin(th), intervals.cos(th)
     ml = p.pole_mass * p.pole_length
     inv_d = (s.square() * p.pole_mass + p.cart_mass).reciprocal()
     q = s * (om.square() * p.pole_length - c * p.gravity) * p.pole_mass
-    energy = (v.square() * (0.5 * (p.cart_mass + p.pole_mass)) + v * om * c * ml
-              + om.square() * (0.5 * ml * p.pole_length) + (c - 1.0) * (ml * p.gravity))
-    lyapunov = (energy.square() * system.k_energy + v.square() * system.k_velocity
-                + pos.square() * system.k_position) * 0.5
-    b = energy * system.k_energy + inv_d * system.k_velocity
+    e_terms = (v.square() * (0.5 * (p.cart_mass + p.pole_mass)), v * om * c * ml,
+               om.square() * (0.5 * ml * p.pole_length), (c - 1.0) * (ml * p.gravity))
+    energy = e_terms[0] + e_terms[1] + e_terms[2] + e_terms[3]
+    e_scale = sum(_magnitude(t) for t in e_terms)
+    l_terms = (energy.square() * (0.5 * system.k_energy), v.square() * (0.5 * system.k_velocity),
+               pos.square() * (0.5 * system.k_position))
+    lyapunov = l_terms[0] + l_terms[1] + l_terms[2]
+    l_scale = sum(_magnitude(t) for t in l_terms) + e_scale * _magnitude(energy) * system.k_energy
+    b_terms = (energy * system.k_energy, inv_d * system.k_velocity)
+    b = b_terms[0] + b_terms[1]
+    b_scale = _magnitude(b_terms[0]) + _magnitude(b_terms[1]) + e_scale * system.k_energy
     cart = pos * system.k_position
     # a ∓ F·b = k_v·(q ∓ F)/D + k_x·x ∓ F·k_E·E  (q and 1/D kept together: tighter)
-    minus = (q - force) * inv_d * system.k_velocity + cart - energy * (force * system.k_energy)
-    plus = (q + force) * inv_d * system.k_velocity + cart + energy * (force * system.k_energy)
-    return lyapunov, b, minus, plus
+    push = energy * (force * system.k_energy)
+    minus_q, plus_q = (q - force) * inv_d * system.k_velocity, (q + force) * inv_d * system.k_velocity
+    minus, plus = minus_q + cart - push, plus_q + cart + push
+    ab_scale = (torch.maximum(_magnitude(minus_q), _magnitude(plus_q)) + _magnitude(cart) + _magnitude(push)
+                + e_scale * force * system.k_energy)
+    return (lyapunov, l_scale), (b, b_scale), minus, plus, ab_scale
 
 
 def certify_descent_feasible(system, force: float | None = None, *, level: float | None = None,
@@ -121,6 +144,8 @@ def certify_descent_feasible(system, force: float | None = None, *, level: float
         batch: boxes evaluated at once (memory: about 2 KB per box).
     """
     force = float(system.params.force_max if force is None else force)
+    if not (math.isfinite(force) and force > 0):
+        raise ValueError(f"force must be a finite number > 0, got {force!r}")
     level = float(system.lyapunov(system.start_state(1)) if level is None else level)
     box_lo, box_hi = enclosing_box(system, level)
     scale = box_hi - box_lo
@@ -132,13 +157,15 @@ def certify_descent_feasible(system, force: float | None = None, *, level: float
         if lo.shape[0] > batch:
             pending.append((lo[batch:], hi[batch:]))
             lo, hi = lo[:batch], hi[:batch]
-        boxes += lo.shape[0]
-        if boxes > max_boxes:
+        if boxes + lo.shape[0] > max_boxes:
             return FeasibilityCertificate(force, level, False, boxes, proved_boxes, outside_boxes, largest)
-        lyapunov, b, minus, plus = _enclosures(system, force, lo, hi)
-        outside = lyapunov.lo > level + MARGIN
+        boxes += lo.shape[0]
+        (lyapunov, l_scale), (b, b_scale), minus, plus, ab_scale = _enclosures(system, force, lo, hi)
+        outside = lyapunov.lo > level + RELATIVE_MARGIN * (l_scale + level)
+        margin = RELATIVE_MARGIN * ab_scale
         positive_v, negative_v = hi[:, 1] > 0, lo[:, 1] < 0
-        ok = ((b.lo > MARGIN) & (~positive_v | (minus.hi < -MARGIN)) & (~negative_v | (plus.lo > MARGIN)))
+        ok = ((b.lo > RELATIVE_MARGIN * b_scale) & (~positive_v | (minus.hi < -margin))
+              & (~negative_v | (plus.lo > margin)))
         proved_boxes += int((ok & ~outside).sum())
         outside_boxes += int(outside.sum())
         left = ~outside & ~ok
