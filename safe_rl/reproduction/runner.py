@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import Callable
 
 from safe_rl.reproduction.engine import MemberResult, connect, run_groups
-from safe_rl.reproduction.schedule import plan, start_order
+from safe_rl.reproduction.schedule import group_cost, plan
 from safe_rl.training.config import ExperimentConfig
 from safe_rl.training.lane_groups import group_name
 from safe_rl.training.records import TrialRecords
@@ -54,10 +54,9 @@ def train_planned(configs: list[ExperimentConfig], out_dir: Path, *, workers: in
                   on_result: Callable[[list[MemberResult]], None] | None = None,
                   while_waiting: Callable[[], object] | None = None) -> list[MemberResult]:
     """Group ``configs`` by :func:`~safe_rl.reproduction.schedule.plan` for ``workers`` cores
-    and train the groups as Ray tasks in :func:`~safe_rl.reproduction.schedule.start_order`
-    (longest first, a step graph compiled once), each checkpointing under ``out_dir``."""
+    and train the groups as Ray tasks, longest first, each checkpointing under ``out_dir``."""
     schedule = plan(configs, workers or len(configs), share_lanes=share_lanes)
-    groups = start_order([g for w in schedule for g in w])
+    groups = sorted((g for w in schedule for g in w), key=group_cost, reverse=True)
     log.info("groups: %s", ", ".join(group_name(g) for g in groups))
     checkpoints = [experiment_paths(out_dir, group_name(g))[1] for g in groups]
     return run_groups(groups, checkpoints, resume=resume, device=device, progress=progress, address=address,

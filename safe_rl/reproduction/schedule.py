@@ -93,34 +93,6 @@ def plan(configs: list[ExperimentConfig], workers: int, *, share_lanes: bool = T
     return [w for w in best if w]
 
 
-def start_order(groups: list[list[ExperimentConfig]]) -> list[list[ExperimentConfig]]:
-    """The order in which the groups start on the cores: longest first, except that a group whose
-    training step another, longer group compiles waits behind the groups that compile a step of
-    their own.
-
-    Groups of one lane key compile the same ``torch.compile`` graph (one per lane count); the
-    first to compile it writes it to the inductor cache, from which another process loads it in
-    about 4–5 s instead of compiling it for about 20 s. Started side by side, two such groups
-    would both compile it.
-
-    Examples:
-        >>> from safe_rl.training import ExperimentConfig
-        >>> def cfg(name, alg, t):
-        ...     return ExperimentConfig(name=name, algorithm=alg, seed=len(name), paper_end_time=t)
-        >>> groups = [[cfg("s1", "sarsa", 38.0), cfg("s4", "sarsa", 21.0)],
-        ...           [cfg("s2", "sarsa", 67.0), cfg("s3", "sarsa", 21.0)], [cfg("c", "cacla", 20.5)]]
-        >>> [[c.name for c in g] for g in start_order(groups)]
-        [['s2', 's3'], ['c'], ['s1', 's4']]
-    """
-    ranked = sorted(groups, key=group_cost, reverse=True)
-    first, later, seen = [], [], set()
-    for group in ranked:
-        key = lane_key(group[0])
-        (later if key in seen else first).append(group)
-        seen.add(key)
-    return first + later
-
-
 def _longest_first(groups: list[list[ExperimentConfig]], workers: int) -> list[list[list[ExperimentConfig]]]:
     plan_, loads = [[] for _ in range(workers)], [0.0] * workers
     for g in sorted(groups, key=group_cost, reverse=True):
