@@ -4,9 +4,8 @@ Every kernel integrates the same 20 lanes of the pendulum along training-like tr
 (constant ``w`` from 0.05 to 2 ·u_max from the start state, a lane back at the start when it
 reaches the goal), in the same process; the script prints microseconds per lane-interval,
 stage evaluations per lane-interval (dopri5: step attempts per lane × 6) and each
-kernel's ratio to RK4 × 40, then what calling RK4 × 40 through the torch operator
-``safe_rl::native_interval`` (as a compiled training step does) adds to calling the C loop
-directly. End-time accuracy of each method: ``docs/speed.md``.
+kernel's ratio to RK4 × 40, then what calling a kernel through the torch operator
+``safe_rl::native_interval`` (as a compiled training step does) adds to calling it directly. End-time accuracy of each method: ``docs/speed.md``.
 
     python benchmarks/bench_native.py [--lanes 20] [--intervals 400]
 """
@@ -59,13 +58,14 @@ def main() -> None:
         print(f"{name:38s} {us:7.2f} µs per lane-interval  {evals:6.1f} stage evaluations per lane-interval  "
               f"{us / base:.2f}x rk4 x 40")
     print(f"({args.lanes} lanes, {args.intervals} intervals each, one thread)")
-    # what a compiled training step pays to reach the kernel: the operator safe_rl::native_interval
+    # what a compiled training step pays to reach the kernel (the operator safe_rl::native_interval),
+    # on an empty batch so that the C loop's own time (and its noise) is out of the difference
     rk4 = kernels["rk4 x 40"]
-    x, q = p.start_state(args.lanes), p.prepare_param(w)
+    x, q = p.start_state(0), p.prepare_param(w[:0])
     direct = _best_call(lambda: rk4.run(x, q))
     through = _best_call(lambda: torch.ops.safe_rl.native_interval(x, q, rk4.handle))
-    print(f"rk4 x 40, {args.lanes} lanes: the C loop called directly {direct:.1f} µs, through the operator "
-          f"safe_rl::native_interval {through:.1f} µs (dispatch {through - direct:.1f} µs)")
+    print(f"calling the kernel on an empty batch: directly {direct:.2f} µs, through the operator "
+          f"safe_rl::native_interval {through:.2f} µs (dispatch {through - direct:.2f} µs)")
 
 
 def _best_call(fn, calls: int = 2000, repeats: int = 5) -> float:
