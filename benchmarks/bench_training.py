@@ -78,8 +78,8 @@ def ours(runs: int, trials: int, integrator: str, compile_step: bool = True,
     pendulum's torch RK4 in compiled column-form chunks, no C: what a system written only in
     torch gets; it runs between the compiled step's two graphs),
     or ``dopri5`` (the adaptive Dormand-Prince in C, rtol 1e-6, atol 1e-9). ``compile_step``: the training step as one ``torch.compile`` graph (the
-    shipped configs) or eager. The first call (a 2-trial run: compilation, kernel build) is
-    timed separately.
+    shipped configs) or eager. The first call (20 steps of the same run: compilation, kernel
+    build) is timed separately.
     """
     cfg = ExperimentConfig(name="bench", algorithm=algorithm, runs=runs, trials=trials, seed=0, checkpoint_every=10**6,
                            compile=compile_step)
@@ -89,7 +89,8 @@ def ours(runs: int, trials: int, integrator: str, compile_step: bool = True,
         cfg.integrator = IntegratorConfig(method="rk4", substeps=40, chunk=10, native=integrator == "native",
                                           compile=integrator == "torch")  # torch: its compiled column-form chunks
     start = time.perf_counter()
-    train(dataclasses.replace(cfg, trials=2), progress=False)  # first call: compile / build
+    # first call: compile / build, with the same config (the compiled step bakes in the trial count)
+    train(cfg, progress=False, max_env_steps=20)
     first = time.perf_counter() - start
     result = train(cfg, progress=False)
     return result.lane_steps / result.seconds, result.seconds, first

@@ -20,10 +20,9 @@ from safe_rl.integration.integrator import IntegratorConfig
 
 SYSTEMS = ["pendulum", "double_integrator", "cart_pole"]
 ADVERSARIES = ["nan", "inf", "huge", "subnormal", "alternating", "uniform"]
-#: (system, mode, start) where rises were measured: none. (With a 20 N force bound the cart-pole
-#: from states of its level set rose in 33 of 46 080 lane-steps in parameter mode and 18 of 46 080 in
-#: filtered torque mode, each through states where no admissible force existed; the 25 N default is
-#: proved to leave none, :mod:`safe_rl.systems.cart_pole_feasibility`.)
+#: (system, mode, start) where rises are known: none. (A 20 N force bound for the cart-pole leaves
+#: states of its level set with no admissible force, and rises there; the 25 N default is proved to
+#: leave none, :mod:`safe_rl.systems.cart_pole_feasibility`.)
 KNOWN_UNSAFE: set[tuple[str, str, str]] = set()
 
 

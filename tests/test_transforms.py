@@ -206,8 +206,8 @@ def test_violation_check_near_the_separatrix(config, safe):
 @pytest.mark.parametrize("native", [False, True])
 def test_audit_fails_closed_on_non_finite_states(system, method, native):
     """A NaN, infinite or overflowing state handed to the stateless env is flagged, never passed as
-    safe, and outside the certified set; dopri5 ends such lanes NaN at once (before, it spent its
-    100 000 attempts and raised)."""
+    safe, and outside the certified set; dopri5 ends such lanes NaN at once rather than spending
+    its 100 000 step attempts."""
     import safe_rl
 
     cfg = IntegratorConfig(method=method, substeps=40, chunk=40, native=native and system == "pendulum")
@@ -251,3 +251,20 @@ def test_training_stops_with_the_lane_of_a_non_finite_state():
     run.lanes = run.lanes._replace(x=obs)
     with pytest.raises(NonFiniteStateError, match="lane 2 .*step 1 of trial 1"):
         run.step()
+
+
+def test_a_system_with_the_abstract_start_state_signature_gets_its_certified_level():
+    """``start_state(batch, *, dtype, device)`` without defaults, as the base class declares it."""
+    import safe_rl
+    from safe_rl.systems import Pendulum
+
+    class StrictPendulum(Pendulum):
+        def start_state(self, batch, *, dtype, device):
+            return super().start_state(batch, dtype=dtype, device=device)
+
+    system = StrictPendulum()
+    assert system.certified_level == pytest.approx(2.0)
+    env = safe_rl.make_env(system, num_envs=2)
+    td = env.reset()
+    td["action"] = torch.full((2, 1), 0.1, dtype=torch.float64)
+    assert not env.step(td)["next", "outside_certified_set"].any()

@@ -74,6 +74,7 @@ class GymCLFEnv(gym.Env):
             "lyapunov_violation": bool(nxt["lyapunov_violation"]),
             "action_corrected": bool(nxt["action_corrected"]),
             "applied_param": float(nxt["applied_param"]),
+            "outside_certified_set": bool(nxt["outside_certified_set"]),
         }
         for key in nxt.keys():  # the CLF filter's log, in torque mode with a filter
             if isinstance(key, str) and key.startswith("filter_"):

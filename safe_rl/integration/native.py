@@ -328,6 +328,8 @@ def _register(kernel, settings: tuple) -> int:
 def _native_interval_cpu(x: torch.Tensor, prepared: torch.Tensor, handle: int
                          ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """The ``run`` of the native kernel ``handle`` as a torch operator (for ``torch.compile``)."""
+    if x.requires_grad or prepared.requires_grad:
+        raise RuntimeError("safe_rl::native_interval has no gradient; call it on tensors that do not require grad")
     return _KERNELS[handle].run(x, prepared)
 
 
@@ -337,11 +339,15 @@ def _native_interval_shapes(x, prepared, handle):
 
 
 # Registered on the dispatcher directly (schema, CPU kernel, shape function) rather than through
-# ``torch.library.custom_op``, whose Python wrappers (autograd, redispatch) cost about 60 µs per call
-# here; the operator is functional (no aliasing in its schema) and has no gradient (training runs
-# under ``no_grad``).
-_LIBRARY = torch.library.Library("safe_rl", "DEF")
-_LIBRARY.define("native_interval(Tensor x, Tensor prepared, int handle) -> (Tensor, Tensor, Tensor)")
-_LIBRARY.impl("native_interval", _native_interval_cpu, "CPU")
-torch.library.register_fake("safe_rl::native_interval", _native_interval_shapes, lib=_LIBRARY)
-native_interval = torch.ops.safe_rl.native_interval
+# ``torch.library.custom_op``, whose Python wrappers (autograd, redispatch) cost several µs per call
+# (``benchmarks/bench_native.py``: 2.7 µs of dispatch this way against about 10.7 µs); the operator
+# is functional (no aliasing in its schema) and refuses inputs that require grad (training runs
+# under ``no_grad``). A fragment of the ``safe_rl`` namespace, defined once per process.
+try:
+    native_interval = torch.ops.safe_rl.native_interval
+except AttributeError:
+    _LIBRARY = torch.library.Library("safe_rl", "FRAGMENT")
+    _LIBRARY.define("native_interval(Tensor x, Tensor prepared, int handle) -> (Tensor, Tensor, Tensor)")
+    _LIBRARY.impl("native_interval", _native_interval_cpu, "CPU")
+    torch.library.register_fake("safe_rl::native_interval", _native_interval_shapes, lib=_LIBRARY)
+    native_interval = torch.ops.safe_rl.native_interval

@@ -106,7 +106,7 @@ class ControlAffineSystem(ABC):
         adversarial tests sample their states; the audit flags a step that begins outside it
         (``outside_certified_set``). A system whose claims cover a larger set overrides this.
         """
-        return float(self.lyapunov(self.start_state(1)).reshape(-1)[0])
+        return float(self.lyapunov(self.start_state(1, dtype=torch.float64, device="cpu")).reshape(-1)[0])
 
     def in_safe_region(self, x: torch.Tensor) -> torch.Tensor:
         """The CLF's goal region, where ``L`` no longer has to descend (``L ≤ 0``)."""

@@ -139,7 +139,7 @@ class CartPole(ControlAffineSystem):
     #: ``L_g L = ẋ·b`` changes sign whenever the cart turns, and the exact projection of a raw
     #: force onto ``L̇ ≤ 0`` jumps there; the blended filter is continuous (measured by
     #: ``benchmarks/filter_random_torques.py``: with the exact projection L rose in 728 of 1920
-    #: random-force lane-steps at RK4 × 40 and dopri5 stalls; with this band, 0 under dopri5)
+    #: random-force lane-steps at RK4 × 40; with this band, 0 under dopri5)
     filter_band = 1.0
 
     def __init__(self, params: CartPoleParams | None = None, **overrides: float) -> None:

@@ -145,7 +145,8 @@ class TrainingStep:
             system = base.system
             key = repr((lane_key(agent.cfg), f"{type(system).__module__}.{type(system).__qualname__}",
                         repr(getattr(system, "params", None)), base.dt, base.max_steps, str(base.dtype),
-                        self.transition.constraint.tolerance, dataclasses.asdict(integrator.config),
+                        self.transition.constraint.tolerance, self.transition.constraint.certified_level,
+                        dataclasses.asdict(integrator.config),
                         integrator.backend, getattr(integrator.native, "handle", None), str(self.device),
                         self.trials))
             self._fn = functools.partial(_compiled_step(key, fullgraph=whole), self)
