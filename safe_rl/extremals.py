@@ -67,16 +67,17 @@ def hamiltonian_field(system: ControlAffineSystem, x: torch.Tensor, p: torch.Ten
     piecewise constant), by autograd of the system's own ``f`` and ``g``.
     """
     low, high = system.control_low.to(x), system.control_high.to(x)
+    if system.control_dim != 1:
+        raise ValueError(f"the extremal field handles one control input, got {system.control_dim}")
     with torch.enable_grad():
         xg = x.detach().requires_grad_(True)
-        g = system.g(xg)  # (N, n, m)
-        s = (p.unsqueeze(-1) * g).sum(-2)  # (N, m) switching function
+        g = system.g(xg)[..., 0]  # (N, n): the one input's column
+        s = (p * g).sum(-1, keepdim=True)  # (N, 1) switching function pᵀg
         if u is None:
             u = _bang(s.detach(), low, high)
-        xdot = system.f(xg) + (g @ u.unsqueeze(-1)).squeeze(-1)
-        h = (p * xdot).sum()
-        if h.requires_grad:
-            (dh_dx,) = torch.autograd.grad(h, xg, allow_unused=True)
+        xdot = system.f(xg) + g * u
+        if xdot.requires_grad:  # ∂H/∂x = (∂ẋ/∂x)ᵀ p: one vector-Jacobian product
+            (dh_dx,) = torch.autograd.grad(xdot, xg, grad_outputs=p, allow_unused=True)
         else:  # dynamics that do not depend on the state (e.g. ẋ = u): the costate is constant
             dh_dx = None
     if dh_dx is None:
