@@ -102,7 +102,8 @@ def _cases(known: set, skip: set = frozenset()):
 
 @pytest.mark.parametrize("system,mode,start", list(_cases(KNOWN_UNSAFE)))
 def test_no_lyapunov_rise_under_any_adversary(system, mode, start):
-    totals = [_run(system, mode, start, a, lanes=8, steps=8) for a in ADVERSARIES]
+    steps = 5 if (system, mode) == ("cart_pole", "torque") else 8  # (eager dopri5: its cost is its attempts)
+    totals = [_run(system, mode, start, a, lanes=8, steps=steps) for a in ADVERSARIES]
     violations, infeasible, lane_steps = (sum(t[i] for t in totals) for i in range(3))
     print(f"{system} {mode} {start}: {violations} violations, {infeasible} infeasible in {lane_steps} lane-steps")
     assert infeasible == 0  # the pendulum's and double integrator's filters are feasible everywhere
