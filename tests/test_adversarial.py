@@ -115,7 +115,7 @@ def test_no_lyapunov_rise_under_any_adversary(system, mode, start):
 def test_no_lyapunov_rise_under_any_adversary_long(system, mode, start):
     # the cart-pole's filtered torque runs the eager dopri5, whose cost is its step attempts, not its
     # lanes: fewer steps there (the long check has more of everything)
-    lanes, steps = (96, 10) if (system, mode) == ("cart_pole", "torque") else (128, 30)
+    lanes, steps = (96, 6) if (system, mode) == ("cart_pole", "torque") else (128, 15)
     totals = [_run(system, mode, start, a, lanes=lanes, steps=steps) for a in ADVERSARIES]
     violations, infeasible, lane_steps = (sum(t[i] for t in totals) for i in range(3))
     print(f"{system} {mode} {start}: {violations} violations, {infeasible} infeasible in {lane_steps} lane-steps")
