@@ -9,6 +9,7 @@ import torch
 
 from safe_rl.envs.factory import make_env
 from safe_rl.integration.integrator import IntegratorConfig
+from safe_rl.transforms.lyapunov_constraint import uncovered_step
 
 
 @dataclass
@@ -86,7 +87,7 @@ def rollout_constant(system: str, w: float, *, integrator: IntegratorConfig | No
     min_l = float(sys_.lyapunov(td["observation"])[0])
     for nxt in constant_parameter_steps(env, action):
         steps += 1
-        violations += int((nxt["lyapunov_violation"] | nxt["outside_certified_set"]).sum())
+        violations += int(uncovered_step(nxt).sum())
         corrections += int(nxt["action_corrected"].sum())
         applied = nxt["applied_param"]
         min_l = min(min_l, float(nxt["lyapunov"].min()))

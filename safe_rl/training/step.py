@@ -28,6 +28,7 @@ import torch
 from safe_rl.envs.tensor_step import ConstrainedStep
 from safe_rl.training.agents import Agent
 from safe_rl.training.lane_groups import lane_key
+from safe_rl.transforms.lyapunov_constraint import uncovered_step
 
 log = logging.getLogger(__name__)
 
@@ -200,9 +201,7 @@ class TrainingStep:
         else:  # CACLA: the update, then the next action from the updated actor (below)
             agent.learn(x, phi, obs_next, phi_next, reward, terminated, action, nxt["applied_param"], learn)
         # the trial's running totals
-        # a step counts as a violation when the audit flags it or when it starts outside the
-        # certified set (the start's level set), where no guarantee speaks for it
-        violation = nxt["lyapunov_violation"] | nxt["outside_certified_set"]
+        violation = uncovered_step(nxt)
         applied = nxt["applied_param"]
         step_values = torch.cat((reward, violation.to(acc.dtype), nxt["action_corrected"].to(acc.dtype), applied,
                                  torch.ones_like(reward)), -1)

@@ -32,6 +32,22 @@ AUDIT_KEYS = ("lyapunov_before", "lyapunov", "lyapunov_decrease", "lyapunov_viol
               "action_corrected", "applied_param", "outside_certified_set")
 
 
+def uncovered_step(entries) -> torch.Tensor:
+    """Steps no guarantee speaks for: the audit's violation, or a start outside the certified set.
+
+    What training and ``safe-rl evaluate`` count as violations; ``entries`` are a step's audit
+    entries (a ``next`` tensordict or the dict :meth:`LyapunovConstraint.audit` returns).
+
+    Examples:
+        >>> import torch
+        >>> entries = {"lyapunov_violation": torch.tensor([False, True, False]),
+        ...            "outside_certified_set": torch.tensor([False, False, True])}
+        >>> uncovered_step(entries).tolist()
+        [False, True, True]
+    """
+    return entries["lyapunov_violation"] | entries["outside_certified_set"]
+
+
 def sanitize_param(action: torch.Tensor, low: float, high: float, fallback: float):
     """Map any action into ``[low, high]``; returns ``(w, corrected)``.
 
