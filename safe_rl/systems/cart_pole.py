@@ -257,9 +257,10 @@ class CartPole(ControlAffineSystem):
         b = self.k_energy * e + self.k_velocity / d
         return a, b, d, q, c
 
-    def _interval(self, v: torch.Tensor, a: torch.Tensor, b: torch.Tensor):
-        """``(lo, hi, feasible)``: the forces in ``[−F_max, F_max]`` with ``L̇ = ẋ·(a + b·F) ≤ 0``."""
-        f_max = self.params.force_max
+    def _interval(self, v: torch.Tensor, a: torch.Tensor, b: torch.Tensor, force: float | None = None):
+        """``(lo, hi, feasible)``: the forces in ``[−F, F]`` with ``L̇ = ẋ·(a + b·F) ≤ 0`` (``F``:
+        ``force``, by default ``force_max``)."""
+        f_max = self.params.force_max if force is None else force
         return admissible_interval(v * a, v * b, torch.zeros_like(v), 0.0, -f_max, f_max)
 
     def _force(self, v: torch.Tensor, a: torch.Tensor, b: torch.Tensor, w: torch.Tensor) -> torch.Tensor:

@@ -178,7 +178,7 @@ def certify_descent_feasible(system, force: float | None = None, *, level: float
         a_c, b_c, *_ = system._affine_terms(pos, v, th, om)
         need = torch.where(inside & (v != 0), torch.sign(v) * a_c / b_c, torch.full_like(v, -math.inf))
         largest = max(largest, float(need.max()))
-        bad = inside & (((v > 0) & (a_c - force * b_c > 0)) | ((v < 0) & (a_c + force * b_c < 0)))
+        bad = inside & ~system._interval(v, a_c, b_c, force)[2]
         if bool(bad.any()):
             witness = tuple(float(z) for z in centre[bad][0])
             return FeasibilityCertificate(force, level, False, boxes, proved_boxes, outside_boxes, largest, witness)
