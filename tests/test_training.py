@@ -254,3 +254,33 @@ def test_byte_flips_in_a_checkpoint_are_refused_or_harmless(tmp_path):
         assert content_digest(payload) == original, f"byte {pos} changed the state silently"
         harmless += 1
     assert refused > 100 and refused + harmless == 150
+
+
+@pytest.mark.parametrize("unwritten", [1, 3, 256])
+def test_records_written_in_batches_equal_each_trial_and_its_logged_scalars(monkeypatch, unwritten):
+    """The loop keeps the record rows of finished trials and writes them in batches: every
+    batch size gives the same records, and the logger gets every trial's fields once, equal to them."""
+    from safe_rl.training.loop import _Run
+
+    class Scalars:
+        def __init__(self):
+            self.seen: dict[tuple[str, int], float] = {}
+
+        def log_scalar(self, name, value, step=None):
+            assert (name, step) not in self.seen
+            self.seen[(name, step)] = value
+
+    monkeypatch.setattr(_Run, "UNWRITTEN_STEPS", unwritten)
+    cfg = small("sarsa")
+    cfg.trials = 6
+    logger = Scalars()
+    rec = train(cfg, progress=False, logger=logger).records
+    monkeypatch.setattr(_Run, "UNWRITTEN_STEPS", 1)
+    ref = train(cfg, progress=False).records
+    for name, value in ref.as_dict().items():
+        assert torch.equal(value.nan_to_num(-1), getattr(rec, name).nan_to_num(-1)), name
+    assert len(logger.seen) == 3 * 6 * 6
+    for (name, step), value in logger.seen.items():
+        run, field = name.split("/")
+        stored = float(getattr(rec, field)[int(run[3:]), step - 1])
+        assert value == stored or (value != value and stored != stored), (name, step)

@@ -8,8 +8,7 @@ tensordict (so every lane follows its own trial-indexed schedule) and draw from 
 
 from __future__ import annotations
 
-import contextlib
-import itertools
+import math
 
 import torch
 from tensordict import TensorDictBase
@@ -17,12 +16,105 @@ from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 
 
-class LaneGenerators:
-    """One random stream per block of consecutive lanes (several experiments as lanes of one env).
+class RandomStream:
+    """One experiment's random numbers: a ``torch.Generator`` whose uniform numbers are drawn ahead.
 
-    A draw of shape ``(N, ...)`` is made block by block, each block from its own generator
-    with its own lane count, so every block receives exactly the numbers it would receive if
-    it ran alone with that generator.
+    A step can look at the uniform ``[0, 1)`` numbers it may need (:meth:`uniform`, drawn ahead
+    :attr:`AHEAD` at a time) and use up only those it needed (:meth:`use`), without a generator
+    call each time; :meth:`rand` takes pending numbers first. A float64 ``torch.rand`` on the
+    CPU draws its numbers one after the other, so the numbers taken from the block are exactly
+    those that drawing each request directly would give, in the same order (tested). The
+    state (:meth:`get_state`) holds the numbers drawn ahead and not yet used, so a resumed run
+    continues the same stream on any device. Normal draws (:meth:`randn`) go to the generator
+    directly; they are refused while uniform numbers are pending (the order would change).
+
+    Examples:
+        >>> import torch
+        >>> stream = RandomStream(torch.Generator().manual_seed(0))
+        >>> ahead = stream.uniform(5, dtype=torch.float64)  # looked at, not used up
+        >>> stream.use(2)
+        >>> direct = torch.rand(5, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+        >>> torch.equal(stream.rand((3,), dtype=torch.float64), direct[2:])
+        True
+    """
+
+    #: how many uniform numbers are drawn ahead at a time
+    AHEAD = 4096
+
+    def __init__(self, generator: torch.Generator) -> None:
+        self.generator = generator
+        self._block: torch.Tensor | None = None  # numbers drawn ahead (1-D) ...
+        self._used = 0  # ... of which the first _used are used up
+
+    @property
+    def pending(self) -> int:
+        """How many uniform numbers are drawn ahead and not yet used."""
+        return 0 if self._block is None else self._block.numel() - self._used
+
+    def uniform(self, count: int, *, dtype: torch.dtype) -> torch.Tensor:
+        """The next ``count`` uniform numbers (a 1-D view; not used up until :meth:`use`)."""
+        have = self.pending
+        if self._block is not None and self._block.dtype != dtype:
+            if have:
+                raise RuntimeError(f"{have} uniform numbers of dtype {self._block.dtype} are pending; "
+                                   f"a {dtype} draw would change their order")
+            self._block = None
+        if have < count:
+            more = torch.rand(max(self.AHEAD, count - have), generator=self.generator, dtype=dtype,
+                              device=self.generator.device)
+            self._block = more if not have else torch.cat((self._block[self._used:], more))
+            self._used = 0
+        return self._block[self._used:self._used + count]
+
+    def use(self, count: int) -> None:
+        """Use up the next ``count`` uniform numbers (those :meth:`uniform` returned first)."""
+        if count > self.pending:
+            raise ValueError(f"cannot use {count} uniform numbers: {self.pending} are drawn ahead")
+        self._used += count
+
+    def rand(self, shape, *, dtype: torch.dtype) -> torch.Tensor:
+        """Uniform draws of ``shape``, used up (what ``torch.rand(shape, generator=...)`` gives):
+        the pending numbers first, the rest from the generator directly."""
+        count, have = math.prod(shape), self.pending
+        if not have:
+            return torch.rand(shape, generator=self.generator, dtype=dtype, device=self.generator.device)
+        head = self.uniform(min(count, have), dtype=dtype)
+        self.use(head.numel())
+        if count > have:
+            head = torch.cat((head, torch.rand(count - have, generator=self.generator, dtype=dtype,
+                                               device=self.generator.device)))
+        return head.reshape(shape)
+
+    def randn(self, shape, *, dtype: torch.dtype) -> torch.Tensor:
+        """Standard normal draws of ``shape``, from the generator directly."""
+        if self.pending:
+            raise RuntimeError(f"{self.pending} uniform numbers are pending; a normal draw now "
+                               "would change the order of the stream")
+        return torch.randn(shape, generator=self.generator, dtype=dtype, device=self.generator.device)
+
+    def get_state(self) -> dict[str, torch.Tensor]:
+        """``{"generator": state, "pending": numbers drawn ahead and not used}`` (for checkpoints)."""
+        pending = torch.empty(0, dtype=torch.float64) if not self.pending else self._block[self._used:]
+        return {"generator": self.generator.get_state(), "pending": pending.detach().cpu().clone()}
+
+    def set_state(self, state: dict[str, torch.Tensor]) -> None:
+        """Inverse of :meth:`get_state`."""
+        if not (isinstance(state, dict) and set(state) == {"generator", "pending"}
+                and all(isinstance(v, torch.Tensor) for v in state.values()) and state["pending"].ndim == 1
+                and state["pending"].is_floating_point()):
+            raise ValueError("a random stream's state is {'generator': tensor, 'pending': 1-D float tensor}")
+        self.generator.set_state(state["generator"])
+        pending = state["pending"].to(self.generator.device)
+        self._block, self._used = (pending if pending.numel() else None), 0
+
+
+class LaneGenerators:
+    """One random stream per block of consecutive lanes (one experiment's runs per block).
+
+    A draw of shape ``(N, ...)`` is made block by block, each block from its own stream
+    (:class:`RandomStream`) with its own lane count, so every block receives exactly the
+    numbers it would receive if it ran alone with that generator. A single experiment is a
+    block of one.
 
     Examples:
         >>> import torch
@@ -33,52 +125,55 @@ class LaneGenerators:
         True
     """
 
-    def __init__(self, generators: list[torch.Generator], sizes: list[int]) -> None:
-        if len(generators) != len(sizes) or not generators or any(n < 1 for n in sizes):
+    def __init__(self, streams: list[RandomStream | torch.Generator], sizes: list[int]) -> None:
+        if len(streams) != len(sizes) or not streams or any(n < 1 for n in sizes):
             raise ValueError("one generator per block, each block with at least one lane")
-        self.generators, self.sizes = list(generators), [int(n) for n in sizes]
-        self._active: list[bool] | None = None
+        self.streams = [s if isinstance(s, RandomStream) else RandomStream(s) for s in streams]
+        self.sizes = [int(n) for n in sizes]
 
-    @contextlib.contextmanager
-    def only_blocks_with(self, lanes: torch.Tensor):
-        """Within the block, only blocks with a ``True`` lane draw (the others get zeros and
-        their generators do not move): what a block alone draws after a partial reset, where
-        it draws only if one of its own lanes was reset."""
-        flags = lanes.reshape(-1).to("cpu")
-        starts = [0, *itertools.accumulate(self.sizes)]
-        previous, self._active = self._active, [bool(flags[a:b].any()) for a, b in zip(starts, starts[1:])]
-        try:
-            yield
-        finally:
-            self._active = previous
+    @property
+    def generators(self) -> list[torch.Generator]:
+        """Each block's ``torch.Generator``."""
+        return [s.generator for s in self.streams]
 
-    def _draw(self, fn, shape, dtype, device) -> torch.Tensor:
+    def _check(self, shape) -> tuple[int, ...]:
         shape = tuple(shape)
         if not shape or shape[0] != sum(self.sizes):
             raise ValueError(f"the leading dimension must be the {sum(self.sizes)} lanes, got shape {shape}")
-        active = self._active or [True] * len(self.sizes)
-        return torch.cat([fn((n, *shape[1:]), generator=g, dtype=dtype, device=device) if on
-                          else torch.zeros((n, *shape[1:]), dtype=dtype, device=device)
-                          for g, n, on in zip(self.generators, self.sizes, active)])
+        return shape
 
-    def rand(self, shape, *, dtype, device) -> torch.Tensor:
+    def rand(self, shape, *, dtype, device=None) -> torch.Tensor:
         """Uniform ``[0, 1)`` draws, block by block."""
-        return self._draw(torch.rand, shape, dtype, device)
+        shape = self._check(shape)
+        parts = [s.rand((n, *shape[1:]), dtype=dtype) for s, n in zip(self.streams, self.sizes)]
+        return parts[0] if len(parts) == 1 else torch.cat(parts)
 
-    def randn(self, shape, *, dtype, device) -> torch.Tensor:
+    def randn(self, shape, *, dtype, device=None) -> torch.Tensor:
         """Standard normal draws, block by block."""
-        return self._draw(torch.randn, shape, dtype, device)
+        shape = self._check(shape)
+        parts = [s.randn((n, *shape[1:]), dtype=dtype) for s, n in zip(self.streams, self.sizes)]
+        return parts[0] if len(parts) == 1 else torch.cat(parts)
 
-    def get_state(self) -> list[torch.Tensor]:
-        """Every block's generator state (for checkpoints)."""
-        return [g.get_state() for g in self.generators]
+    def uniform_ahead(self, per_lane: int, *, dtype) -> torch.Tensor:
+        """The next ``per_lane`` uniform numbers of each lane's block, not used up: the blocks'
+        ``n_b·per_lane`` numbers one block after the other, as one new 1-D tensor."""
+        return torch.cat([s.uniform(n * per_lane, dtype=dtype) for s, n in zip(self.streams, self.sizes)])
 
-    def set_state(self, states: list[torch.Tensor]) -> None:
+    def use(self, per_lane: list[int]) -> None:
+        """Use up ``per_lane[b]`` numbers per lane of block ``b`` (in the order of :meth:`uniform_ahead`)."""
+        for s, n, k in zip(self.streams, self.sizes, per_lane):
+            s.use(n * k)
+
+    def get_state(self) -> list[dict[str, torch.Tensor]]:
+        """Every block's stream state (for checkpoints)."""
+        return [s.get_state() for s in self.streams]
+
+    def set_state(self, states: list[dict[str, torch.Tensor]]) -> None:
         """Inverse of :meth:`get_state`."""
-        if len(states) != len(self.generators):
-            raise ValueError(f"expected {len(self.generators)} generator states, got {len(states)}")
-        for g, state in zip(self.generators, states):
-            g.set_state(state)
+        if not isinstance(states, list) or len(states) != len(self.streams):
+            raise ValueError(f"expected {len(self.streams)} random-stream states")
+        for s, state in zip(self.streams, states):
+            s.set_state(state)
 
 
 Generator = torch.Generator | LaneGenerators
@@ -87,7 +182,7 @@ Generator = torch.Generator | LaneGenerators
 def _draw(fn, generator: Generator | None, shape, like: torch.Tensor) -> torch.Tensor:
     """``fn`` (``torch.rand`` or ``torch.randn``) from a generator or block by block."""
     if isinstance(generator, LaneGenerators):
-        return generator._draw(fn, shape, like.dtype, like.device)
+        return (generator.rand if fn is torch.rand else generator.randn)(shape, dtype=like.dtype)
     return fn(shape, generator=generator, dtype=like.dtype, device=like.device)
 
 

@@ -2,15 +2,14 @@
 
 One class per algorithm (:class:`CaclaAgent`, :class:`SarsaAgent`). Each owns what the training
 step (:mod:`safe_rl.training.step`) asks of a learner, on plain tensors: the features ``φ`` of
-a state, the random draws of one step (made eagerly, from the experiment's generator), the
-action from given draws, and one online update through the loss module's
+a state, the random numbers one step may use (taken eagerly from the experiment's random
+streams), the action from given draws, and one online update through the loss module's
 :meth:`~safe_rl.objectives.CACLALoss.update` (the arithmetic of its ``sgd_step``). Nothing here
-is random except :meth:`draws`, so the step that calls the rest can be compiled as one graph.
+is random except :meth:`~Agent.draws`, so the step that calls the rest can be compiled as one graph.
 """
 
 from __future__ import annotations
 
-import contextlib
 from abc import ABC, abstractmethod
 
 import torch
@@ -64,8 +63,12 @@ class Agent(ABC):
     exploration: GaussianNoise | EpsilonGreedy
     policy: TensorDictSequential
 
-    def __init__(self, cfg: ExperimentConfig) -> None:
+    def __init__(self, cfg: ExperimentConfig, generator) -> None:
         self.cfg = cfg
+        #: the random streams, one per block of lanes (a single experiment is a block of one)
+        self.streams = generator if isinstance(generator, LaneGenerators) else LaneGenerators([generator], [cfg.runs])
+        #: lanes per block
+        self.block_sizes = list(self.streams.sizes)
 
     @property
     @abstractmethod
@@ -87,20 +90,28 @@ class Agent(ABC):
 
     @abstractmethod
     def draws(self, like: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        """The random numbers of one action per lane (``like``: any ``(N, …)`` float tensor)."""
+        """The random numbers one step may use (``like``: any ``(N, …)`` float tensor)."""
+
+    def action_draws(self, draws: tuple[torch.Tensor, ...], *, reset: bool = False) -> tuple[torch.Tensor, ...]:
+        """The part of ``draws`` that chooses the step's next action (``reset``: a reset lane's
+        action at its start state, where the algorithm chooses it apart)."""
+        return draws
+
+    def used_draws(self, block_resets: list[bool]) -> None:
+        """After a step: use up what it drew (``block_resets``: per block of lanes, whether a lane
+        of it was reset)."""
+
+    def block_flags(self, lanes: torch.Tensor) -> torch.Tensor:
+        """Per block of lanes (one experiment each), whether any of its ``lanes`` is set, ``(B,)``."""
+        starts = [0]
+        for n in self.block_sizes:
+            starts.append(starts[-1] + n)
+        return torch.stack([lanes[a:b].any() for a, b in zip(starts, starts[1:])])
 
     @abstractmethod
     def act(self, obs: torch.Tensor, phi: torch.Tensor, level: torch.Tensor,
             draws: tuple[torch.Tensor, ...]) -> torch.Tensor:
         """The exploratory action per lane at ``obs`` (``phi = features(obs)``) from ``draws``."""
-
-    @contextlib.contextmanager
-    def drawing_for(self, lanes: torch.Tensor):
-        """Draws made inside come only from the blocks of lanes with a ``True`` lane (several
-        experiments as lanes of one env: each block draws as it would alone)."""
-        gen = self.exploration.generator
-        with gen.only_blocks_with(lanes) if isinstance(gen, LaneGenerators) else contextlib.nullcontext():
-            yield
 
     @torch.no_grad()
     def take_lanes(self, other: Agent, lanes: torch.Tensor) -> None:
@@ -116,7 +127,7 @@ class CaclaAgent(Agent):
     chooses_next_action_first = False
 
     def __init__(self, cfg: ExperimentConfig, system: ControlAffineSystem, generator, device) -> None:
-        super().__init__(cfg)
+        super().__init__(cfg, generator)
         lanes = cfg.runs
         actor = make_rbf(system, cfg, outputs=1, lanes=lanes, init=0.0, device=device)
         _flat_start(actor, system, cfg.cacla.actor_init * system.param_unit, device)
@@ -128,7 +139,7 @@ class CaclaAgent(Agent):
         self.target_is_applied = cfg.cacla.actor_target == "applied"
         if self.target_is_applied:
             self.loss.set_keys(action=("next", "applied_param"))
-        self.exploration = GaussianNoise(generator=generator)
+        self.exploration = GaussianNoise(generator=self.streams)
         self.policy = TensorDictSequential(actor_m, self.exploration)
         self.networks = {"actor": actor, "critic": critic}
 
@@ -165,13 +176,13 @@ class SarsaAgent(Agent):
     chooses_next_action_first = True
 
     def __init__(self, cfg: ExperimentConfig, system: ControlAffineSystem, generator, device) -> None:
-        super().__init__(cfg)
+        super().__init__(cfg, generator)
         q = make_rbf(system, cfg, outputs=len(cfg.sarsa.values), lanes=cfg.runs, init=0.0, device=device)
         if cfg.sarsa.q_init != 0.0:
             _flat_start(q, system, cfg.sarsa.q_init, device)
         q_m = TensorDictModule(q, ["observation"], ["action_value"])
         self.loss = SARSALoss(q_m, gamma=cfg.gamma)
-        self.exploration = EpsilonGreedy(generator=generator, tie_break=cfg.sarsa.tie_break)
+        self.exploration = EpsilonGreedy(generator=self.streams, tie_break=cfg.sarsa.tie_break)
         self.policy = TensorDictSequential(q_m, self.exploration)
         self.networks = {"qvalue": q}
 
@@ -183,9 +194,32 @@ class SarsaAgent(Agent):
     def _level_range(self) -> tuple[float, float]:
         return self.cfg.sarsa.epsilon_start, self.cfg.sarsa.epsilon_end
 
-    def draws(self, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        k = len(self.cfg.sarsa.values)
-        return self.exploration.draw(like[..., :1].expand(*like.shape[:-1], k))
+    def draws(self, like: torch.Tensor) -> tuple[torch.Tensor]:
+        """The uniform numbers of two ε-greedy choices per lane, looked at ahead and used up
+        after the step (:meth:`used_draws`): the choice of ``a'`` at ``s'`` and, where a lane is
+        reset, its choice at the start state. Per block of lanes, each choice is what
+        :meth:`EpsilonGreedy.draw` would draw from the block's stream: ``u`` ``(n, K)``, then
+        ``explore`` ``(n,)``; the second is used up only by blocks with a reset lane, as the
+        block alone would draw it."""
+        return (self.streams.uniform_ahead(2 * (self._num_values + 1), dtype=like.dtype),)
+
+    @property
+    def _num_values(self) -> int:
+        return len(self.cfg.sarsa.values)
+
+    def action_draws(self, draws, *, reset=False):
+        """``(u (N, K), explore (N,))`` of this step's choice, or of a reset lane's (``reset``)."""
+        k, (flat,) = self._num_values, draws
+        u, explore, start = [], [], 0
+        for n in self.block_sizes:
+            choice = flat[start + (n * (k + 1) if reset else 0):][: n * (k + 1)]
+            u.append(choice[: n * k].reshape(n, k))
+            explore.append(choice[n * k:])
+            start += 2 * n * (k + 1)
+        return (u[0], explore[0]) if len(u) == 1 else (torch.cat(u), torch.cat(explore))
+
+    def used_draws(self, block_resets):
+        self.streams.use([(self._num_values + 1) * (1 + bool(r)) for r in block_resets])
 
     def values(self, phi: torch.Tensor) -> torch.Tensor:
         """``Q(s, ·)`` from ``φ(s)``, ``(N, K)``."""

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import torch
 
-FORMAT = "safe_rl.checkpoint/2"
+FORMAT = "safe_rl.checkpoint/3"
 
 
 from safe_rl.errors import CheckpointError  # noqa: E402  (re-exported here)
@@ -68,8 +68,12 @@ def load_checkpoint(path: str | Path, fingerprint: str) -> dict:
     except Exception as err:  # corrupt, truncated, or carrying code objects
         raise CheckpointError(f"{path}: not a readable safe_rl checkpoint ({type(err).__name__})") from None
     if not isinstance(data, dict) or data.get("format") != FORMAT:
-        raise CheckpointError(f"{path}: not a safe_rl checkpoint (format {data.get('format')!r})"
-                              if isinstance(data, dict) else f"{path}: not a safe_rl checkpoint")
+        found = data.get("format") if isinstance(data, dict) else None
+        if isinstance(found, str) and found.startswith("safe_rl.checkpoint/"):
+            raise CheckpointError(f"{path}: written by another version of safe_rl (format {found!r}; this one reads "
+                                  f"{FORMAT!r}); start the run afresh")
+        raise CheckpointError(f"{path}: not a safe_rl checkpoint (format {found!r})" if isinstance(data, dict)
+                              else f"{path}: not a safe_rl checkpoint")
     payload = data.get("payload")
     if not isinstance(payload, dict) or data.get("digest") != content_digest(payload):
         raise CheckpointError(f"{path}: its content does not match its digest (the file was damaged or altered); "

@@ -25,13 +25,13 @@ import torch
 
 from safe_rl.envs.factory import make_env
 from safe_rl.errors import NonFiniteStateError
-from safe_rl.modules.exploration import LaneGenerators
+from safe_rl.modules.exploration import LaneGenerators, RandomStream
 from safe_rl.training.agents import Agent, build_agent
 from safe_rl.training.checkpoint import CheckpointError, check_run_state, load_checkpoint, save_checkpoint
 from safe_rl.training.config import ExperimentConfig
 from safe_rl.training.lane_groups import lane_slices, merged_config
 from safe_rl.training.records import TrialRecords
-from safe_rl.training.step import ACCUMULATORS, LaneState, StepOutcome, TrainingStep
+from safe_rl.training.step import ACCUMULATORS, RECORD_COLUMNS, LaneState, StepOutcome, TrainingStep
 
 if TYPE_CHECKING:
     from torchrl.record.loggers import Logger
@@ -95,10 +95,12 @@ class _Run:
         self.all_blocks = [cfg] if isinstance(cfg, ExperimentConfig) else list(cfg)
         self.device = torch.device(device)
         self.finished: dict[str, TrialRecords] = {}  # blocks done and dropped from the env
-        self._generators = {b.name: torch.Generator(device=self.device).manual_seed(b.seed) for b in self.all_blocks}
+        self._streams = {b.name: RandomStream(torch.Generator(device=self.device).manual_seed(b.seed))
+                         for b in self.all_blocks}
         self._build(self.all_blocks)
         cfg = self.cfg
-        self.records = TrialRecords.empty(cfg.runs, cfg.trials, self.env.base_env.max_steps, self.device)
+        self._records = TrialRecords.empty(cfg.runs, cfg.trials, self.env.base_env.max_steps, self.device)
+        self._unwritten: list[torch.Tensor] = []  # steps' record rows not yet written (see _write_records)
         self.env_steps = 0
         self.next_checkpoint = cfg.checkpoint_every
         self.lanes = self.step_fn.start()
@@ -110,10 +112,20 @@ class _Run:
         self.cfg = merged_config(self.blocks)
         self.env = make_training_env(self.blocks, self.device)
         self.system = self.env.base_env.system
-        gens = [self._generators[b.name] for b in self.blocks]
-        self.generator = gens[0] if len(gens) == 1 else LaneGenerators(gens, [b.runs for b in self.blocks])
+        self.generator = LaneGenerators([self._streams[b.name] for b in self.blocks], [b.runs for b in self.blocks])
         self.agent: Agent = build_agent(self.cfg, self.system, self.generator, self.device)
         self.step_fn = TrainingStep(self.env, self.agent, self.cfg.trials, compile=self.cfg.compile)
+
+    @property
+    def records(self) -> TrialRecords:
+        """Every trial's records so far (the rows of recent steps written first)."""
+        self._write_records()
+        return self._records
+
+    @records.setter
+    def records(self, records: TrialRecords) -> None:
+        self._unwritten.clear()
+        self._records = records
 
     @property
     def trial(self) -> torch.Tensor:
@@ -124,14 +136,15 @@ class _Run:
     def trials_done(self) -> int:
         """Trials finished over all runs (dropped blocks included)."""
         dropped = sum(r.end_time.numel() for r in self.finished.values())
-        return dropped + int(self.trial.clamp_max(self.cfg.trials).sum())
+        return dropped + sum(min(c, self.cfg.trials) for c in self.trial_counts)
 
     def drop_finished_blocks(self) -> bool:
         """Take the blocks whose runs all finished out of the env (not the last one)."""
         if len(self.blocks) < 2:
             return False
         slices = lane_slices(self.blocks)
-        done = [b.name for b, lanes in zip(self.blocks, slices) if bool((self.trial[lanes] >= self.cfg.trials).all())]
+        done = [b.name for b, lanes in zip(self.blocks, slices)
+                if all(c >= self.cfg.trials for c in self.trial_counts[lanes])]
         if not done or len(done) == len(self.blocks):
             return False
         for b, lanes in zip(self.blocks, slices):
@@ -155,8 +168,10 @@ class _Run:
 
     def _trials_updated(self) -> None:
         """Refresh what depends only on the trial counters (they change when trials end)."""
-        self.all_done = not bool((self.trial < self.cfg.trials).any())
-        self._any_in_last_trial = bool((self.trial == self.cfg.trials - 1).any())
+        #: trials finished by each live lane, as Python ints (read once, with one device sync)
+        self.trial_counts: list[int] = self.trial.tolist()
+        self.all_done = min(self.trial_counts) >= self.cfg.trials
+        self._any_in_last_trial = self.cfg.trials - 1 in self.trial_counts
         self.trials_changed = True  # for the loop: progress, dropping blocks, checkpoints
 
     # ---- one step ---------------------------------------------------------------------------
@@ -174,35 +189,50 @@ class _Run:
 
     def _record_last_trial(self, trial: torch.Tensor, out: StepOutcome) -> None:
         """Each decision's applied ``w`` in a lane's last trial (Figure 4)."""
-        rec = self.records
+        rec = self._records  # (no trial rows needed: last_trial_w is written at once)
         last = trial == self.cfg.trials - 1
         col = (out.totals[:, STEPS] - 1).long().clamp_max(rec.last_trial_w.shape[1] - 1)
         lanes = torch.arange(trial.shape[0], device=self.device)
         rec.last_trial_w[lanes[last], col[last]] = out.applied[last]
 
-    def _record_trials(self, trial: torch.Tensor, out: StepOutcome) -> None:
-        """The records of the trials that ended in this step."""
-        rec, ended = self.records, out.ended
-        lanes = torch.arange(trial.shape[0], device=self.device)[ended]
-        col = trial[ended]
-        term = out.terminated[ended]
-        totals = out.totals[ended]
-        rec.end_time[lanes, col] = torch.where(term, out.time[ended], torch.full_like(totals[:, 0], float("nan")))
-        rec.ret[lanes, col] = totals[:, ACCUMULATORS.index("ret")]
-        rec.mean_w[lanes, col] = totals[:, ACCUMULATORS.index("w_sum")] / totals[:, STEPS]
-        rec.steps[lanes, col] = totals[:, STEPS].long()
-        rec.violations[lanes, col] = totals[:, ACCUMULATORS.index("violations")].long()
-        rec.corrections[lanes, col] = totals[:, ACCUMULATORS.index("corrections")].long()
-        rec.truncated[lanes, col] = ~term
-        if self.logger is not None:
-            self._log_trials(lanes, col)
+    #: record rows kept before they are written at once (bounds the memory they hold)
+    UNWRITTEN_STEPS = 256
 
-    def _log_trials(self, lanes: torch.Tensor, trials: torch.Tensor) -> None:
+    def _record_trials(self, trial: torch.Tensor, out: StepOutcome) -> None:
+        """Keep the step's record rows (``out.record``); they are written into :attr:`records` (and
+        to the logger) in batches (:meth:`_write_records`), whenever the records are read or
+        enough have gathered."""
+        self._unwritten.append(out.record)
+        if len(self._unwritten) >= self.UNWRITTEN_STEPS:
+            self._write_records()
+
+    def _write_records(self) -> None:
+        """Write the kept rows of every trial that ended into the per-trial records."""
+        if not self._unwritten:
+            return
+        rows = torch.cat(self._unwritten)
+        self._unwritten.clear()
+        lanes_per_step = self._records.end_time.shape[0]
+        lane = torch.arange(lanes_per_step, device=self.device).repeat(rows.shape[0] // lanes_per_step)
+        ended = rows[:, RECORD_COLUMNS.index("ended")] > 0
+        rows, lane = rows[ended], lane[ended]
+        col = rows[:, RECORD_COLUMNS.index("trial")].long()
+        rec = self._records
+        for name in ("end_time", "ret", "mean_w", "steps", "violations", "corrections", "truncated"):
+            field = getattr(rec, name)
+            field[lane, col] = rows[:, RECORD_COLUMNS.index(name)].to(field.dtype)
+        if self.logger is not None:
+            self._log_trials(lane, rows)
+
+    #: the fields each finished trial logs
+    LOGGED = ("end_time", "ret", "mean_w", "steps", "violations", "corrections")
+
+    def _log_trials(self, lanes: torch.Tensor, rows: torch.Tensor) -> None:
         """Each finished trial's scalars, as ``run<lane>/<field>`` at step = trial index (from 1)."""
-        rec = self.records
-        for lane, trial in zip(lanes.tolist(), trials.tolist()):
-            for field in ("end_time", "ret", "mean_w", "steps", "violations", "corrections"):
-                self.logger.log_scalar(f"run{lane}/{field}", float(getattr(rec, field)[lane, trial]), step=trial + 1)
+        columns = [RECORD_COLUMNS.index(f) for f in ("trial", *self.LOGGED)]
+        for lane, (trial, *values) in zip(lanes.tolist(), rows[:, columns].tolist()):
+            for field, value in zip(self.LOGGED, values):
+                self.logger.log_scalar(f"run{lane}/{field}", value, step=int(trial) + 1)
 
     def _stop_if_not_finite(self, out: StepOutcome, before: LaneState) -> None:
         """Raise :class:`NonFiniteStateError` naming the first lane whose state or ``L`` is not finite."""
@@ -343,7 +373,7 @@ def train_lanes(configs: Sequence[ExperimentConfig], *, device: str | torch.devi
         if callback is not None:
             callback(done_now, total)
         done_before = done_now
-        if checkpoint is not None and int(run.trial.min()) >= run.next_checkpoint:
+        if checkpoint is not None and min(run.trial_counts) >= run.next_checkpoint:
             run.next_checkpoint += cfg.checkpoint_every
             save_checkpoint(checkpoint, run.state())
     if bar is not None:

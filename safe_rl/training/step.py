@@ -6,9 +6,10 @@ methods, in TorchRL's order), the update is the loss module's ``update`` (throug
 the reset is the env's ``reset_tensors``, the next action the exploration module's. What the
 step adds is the order and the per-trial running totals.
 
-Every random number is drawn eagerly, before the step, from the experiment's generator
-(:meth:`~safe_rl.training.agents.Agent.draws`), so the step itself is a pure function of
-tensors. With ``compile=True`` it runs under ``torch.compile``: with a native interval (RK4 or
+Every random number a step may use is taken eagerly, before the step, from the experiment's
+random streams (:meth:`~safe_rl.training.agents.Agent.draws`; SARSA looks at the numbers of a
+reset lane's choice ahead and uses them up only where a lane was reset), so the step itself is
+a pure function of tensors, partial resets included. With ``compile=True`` it runs under ``torch.compile``: with a native interval (RK4 or
 Dormand-Prince) as one graph (the interval is the custom operator ``safe_rl::native_interval``
 inside it); with a torch
 interval (RK4 or dopri5, for a system written only in torch) as two graphs, before and after
@@ -40,6 +41,11 @@ COMPILE_OPTIONS = {"realize_reads_threshold": 1, "size_asserts": False}
 #: the running totals of each lane's current trial, as the columns of ``LaneState.acc``
 ACCUMULATORS = ("ret", "violations", "corrections", "w_sum", "steps")
 
+#: the columns of ``StepOutcome.record``: whether the lane's trial ended (recorded) in the step,
+#: its index, and the fields of :class:`~safe_rl.training.records.TrialRecords` it fills
+#: (``end_time`` NaN where truncated; counts exact in float64)
+RECORD_COLUMNS = ("ended", "trial", "end_time", "ret", "mean_w", "steps", "violations", "corrections", "truncated")
+
 
 class LaneState(NamedTuple):
     """What the lanes carry from one step to the next (all tensors, lanes first)."""
@@ -63,11 +69,13 @@ class StepOutcome(NamedTuple):
     applied: torch.Tensor  # (N,) the applied parameter
     violation: torch.Tensor  # (N,) the audit flagged the step
     not_finite: torch.Tensor  # (N,) the state, L or the applied parameter is not finite
-    any: torch.Tensor  # (3,) bool: any lane done, any ended, any violation (read with one sync)
+    record: torch.Tensor  # (N, len(RECORD_COLUMNS)) float64: each lane's trial record, if one ended
+    any: torch.Tensor  # (3 + B,) bool: any lane done, any ended, any violation, then per block of
+    #                    lanes whether one of its lanes was done (read with one sync)
 
     def flags(self) -> tuple[bool, bool, bool]:
         """``(any done, any ended, any violation)`` as Python bools."""
-        done, ended, violation = self.any.tolist()
+        done, ended, violation = self.any[:3].tolist()
         return done, ended, violation
 
 
@@ -167,7 +175,8 @@ class TrainingStep:
         trial = torch.zeros(n, dtype=torch.int64, device=self.device)
         acc = torch.zeros(n, len(ACCUMULATORS), dtype=torch.float64, device=self.device)
         phi = agent.features(x)
-        action = agent.act(x, phi, agent.level(trial), agent.draws(t))
+        action = agent.act(x, phi, agent.level(trial), agent.action_draws(agent.draws(t)))
+        agent.used_draws([False] * len(agent.block_sizes))
         return LaneState(x, t, action, phi, trial, acc)
 
     # ---- one step ---------------------------------------------------------------------------
@@ -175,16 +184,12 @@ class TrainingStep:
     def __call__(self, state: LaneState) -> tuple[LaneState, StepOutcome, tuple[bool, bool, bool]]:
         """One step: the next state, what happened, and ``(any done, any ended, any violation)``."""
         agent = self.agent
-        # CACLA draws the next action's noise (it acts after its update); SARSA its choice at s'
+        # CACLA draws the next action's noise (it acts after its update); SARSA the numbers of its
+        # choice at s' and of a reset lane's choice at its start state
         new, outcome = self._fn(state, agent.draws(state.t))
-        flags = outcome.flags()  # (the step's one device sync)
-        if agent.chooses_next_action_first and flags[0]:
-            # SARSA: lanes just reset act anew at their start state; the draws come only from
-            # the blocks that have such a lane, as each block alone would draw
-            with agent.drawing_for(outcome.done):
-                fresh = agent.act(new.x, new.phi, agent.level(new.trial), agent.draws(new.t))
-            new = new._replace(action=torch.where(outcome.done, fresh, new.action))
-        return new, outcome, flags
+        flags = outcome.any.tolist()  # (the step's one device sync)
+        agent.used_draws(flags[3:])  # a reset lane's numbers only where its block had one
+        return new, outcome, tuple(flags[:3])
 
     def _step(self, state: LaneState, draws: tuple[torch.Tensor, ...]) -> tuple[LaneState, StepOutcome]:
         agent = self.agent
@@ -196,7 +201,7 @@ class TrainingStep:
         phi_next = agent.features(obs_next)
         if agent.chooses_next_action_first:  # SARSA: a' at s' from Q before the update, then the update
             next_values = agent.values(phi_next)
-            next_action = agent.exploration.choose(next_values, agent.level(trial), *draws)
+            next_action = agent.exploration.choose(next_values, agent.level(trial), *agent.action_draws(draws))
             agent.learn(phi, next_values, action, next_action, reward, terminated, learn)
         else:  # CACLA: the update, then the next action from the updated actor (below)
             agent.learn(x, phi, obs_next, phi_next, reward, terminated, action, nxt["applied_param"], learn)
@@ -216,11 +221,21 @@ class TrainingStep:
         if any_lane(done):
             x_next, t_next = self.transition.reset(done, obs_next, nxt["time"])
             phi_root = torch.where(done.unsqueeze(-1), agent.features(x_next), phi_next)
+            if agent.chooses_next_action_first:  # SARSA: a reset lane chooses anew at its start state
+                fresh = agent.act(x_next, phi_root, agent.level(trial_next), agent.action_draws(draws, reset=True))
+                next_action = torch.where(done, fresh, next_action)
         if not agent.chooses_next_action_first:
-            next_action = agent.act(x_next, phi_root, agent.level(trial_next), draws)
+            next_action = agent.act(x_next, phi_root, agent.level(trial_next), agent.action_draws(draws))
         not_finite = ~(torch.isfinite(obs_next).all(-1) & torch.isfinite(nxt["lyapunov"]).squeeze(-1)
                        & torch.isfinite(applied).squeeze(-1))
-        flags = torch.stack((done.any(), ended.any(), violation.any()))
-        outcome = StepOutcome(totals, done, ended, terminated.squeeze(-1), nxt["time"].squeeze(-1),
-                              applied.squeeze(-1), violation.squeeze(-1), not_finite, flags)
+        flags = torch.cat((torch.stack((done.any(), ended.any(), violation.any())), agent.block_flags(done)))
+        term = terminated.squeeze(-1)
+        steps = totals[:, ACCUMULATORS.index("steps")]
+        record = torch.stack((ended.to(totals.dtype), trial.to(totals.dtype),
+                              torch.where(term, nxt["time"].squeeze(-1), torch.full_like(steps, float("nan"))),
+                              totals[:, ACCUMULATORS.index("ret")], totals[:, ACCUMULATORS.index("w_sum")] / steps,
+                              steps, totals[:, ACCUMULATORS.index("violations")],
+                              totals[:, ACCUMULATORS.index("corrections")], (~term).to(totals.dtype)), -1)
+        outcome = StepOutcome(totals, done, ended, term, nxt["time"].squeeze(-1),
+                              applied.squeeze(-1), violation.squeeze(-1), not_finite, record, flags)
         return LaneState(x_next, t_next, next_action, phi_root, trial_next, acc_next), outcome
