@@ -11,6 +11,7 @@ import time
 from pathlib import Path
 
 import pytest
+import torch
 
 from safe_rl.cli import main
 from safe_rl.sweeps.spec import get_value, load_sweep, with_overrides
@@ -257,3 +258,27 @@ def test_a_bad_address_is_one_line_and_writes_nothing(tmp_path, capsys, address,
         err = capsys.readouterr().err.strip()
         assert len(err.splitlines()) == 1 and word in err and address in err
         assert not out.exists()
+
+
+def test_work_alongside_the_groups_runs_in_a_thread_with_one_torch_thread_and_raises_after():
+    """The driver's own work (the reference rows) runs while the groups train; its error is not lost."""
+    import threading
+
+    from safe_rl.reproduction.engine import _Alongside
+
+    seen = {}
+
+    def work():
+        seen["thread"], seen["torch_threads"] = threading.current_thread().name, torch.get_num_threads()
+
+    before = torch.get_num_threads()
+    side = _Alongside(work, one_thread=True)
+    side.join()
+    assert seen == {"thread": "safe_rl-alongside", "torch_threads": 1} and torch.get_num_threads() == before
+
+    def fails():
+        raise KeyError("bounds")
+
+    side = _Alongside(fails, one_thread=False)
+    with pytest.raises(KeyError, match="bounds"):
+        side.join()

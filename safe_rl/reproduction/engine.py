@@ -189,14 +189,16 @@ def _task(group, checkpoint: str, resume: bool, device: str, progress, driver_pa
 def run_groups(groups: Sequence[Sequence[ExperimentConfig]], checkpoints: Sequence[Path], *,
                resume: bool = False, device: str = "cpu", progress: bool = True, address: str | None = None,
                cpus: int | None = None, on_result: Callable[[list[MemberResult]], None] | None = None,
-               while_waiting: Callable[[], object] | None = None) -> list[MemberResult]:
+               alongside: Callable[[], object] | None = None) -> list[MemberResult]:
     """Train every group as a Ray task (in the order given: put the longest first).
 
     ``checkpoints[i]`` is group ``i``'s checkpoint file. ``on_result`` is called in this
     process with each group's results as soon as the group finishes (e.g. to write its records:
-    a later ``--resume`` then need not redo it). ``while_waiting`` is called once here, when a
-    group has finished and no group is left to start (a core is idle then). A failing group
-    cancels the others and its error is raised here as the original exception.
+    a later ``--resume`` then need not redo it). ``alongside`` is called once, in a thread of
+    this process, while the groups train (with one torch thread when Ray is local, so that it
+    shares the cores with the tasks instead of idling one at the end); its error, if any, is
+    raised here after the groups. A failing group cancels the others and its error is raised
+    here as the original exception.
     """
     import ray
 
@@ -204,7 +206,7 @@ def run_groups(groups: Sequence[Sequence[ExperimentConfig]], checkpoints: Sequen
 
     if len(groups) != len(checkpoints):
         raise ValueError(f"{len(groups)} groups but {len(checkpoints)} checkpoints")
-    cores = int(connect(address, cpus).get("CPU", 1))
+    connect(address, cpus)
     from ray import cloudpickle
 
     used = {c.system for g in groups for c in g}
@@ -215,7 +217,7 @@ def run_groups(groups: Sequence[Sequence[ExperimentConfig]], checkpoints: Sequen
                for g, ckpt in zip(groups, checkpoints)}
     bars = _Bars() if progress else None
     results: list[MemberResult] = []
-    waited = while_waiting is None
+    side = _Alongside(alongside, one_thread=address is None) if alongside is not None else None
     try:
         while pending:
             done, _ = ray.wait(list(pending), num_returns=1, timeout=PROGRESS_SECONDS)
@@ -230,9 +232,6 @@ def run_groups(groups: Sequence[Sequence[ExperimentConfig]], checkpoints: Sequen
                     on_result(member_results)
             if bars is not None:
                 bars.show(ray.get(tracker.snapshot.remote()))
-            if not waited and results and 0 < len(pending) < cores:  # a core is idle
-                waited = True
-                while_waiting()
     except BaseException:
         for ref in pending:
             ray.cancel(ref, force=True)
@@ -240,7 +239,39 @@ def run_groups(groups: Sequence[Sequence[ExperimentConfig]], checkpoints: Sequen
     finally:
         if bars is not None:
             bars.close()
+    if side is not None:
+        side.join()
     return results
+
+
+class _Alongside:
+    """``fn()`` in a daemon thread; :meth:`join` waits for it and raises its error, if any."""
+
+    def __init__(self, fn: Callable[[], object], *, one_thread: bool) -> None:
+        import threading
+
+        self.error: BaseException | None = None
+
+        def run() -> None:
+            import torch
+
+            threads = torch.get_num_threads()
+            if one_thread:
+                torch.set_num_threads(1)
+            try:
+                fn()
+            except BaseException as err:  # noqa: BLE001  (raised again in join)
+                self.error = err
+            finally:
+                torch.set_num_threads(threads)
+
+        self.thread = threading.Thread(target=run, name="safe_rl-alongside", daemon=True)
+        self.thread.start()
+
+    def join(self) -> None:
+        self.thread.join()
+        if self.error is not None:
+            raise self.error
 
 
 class _Bars:

@@ -41,9 +41,9 @@ def reproduce(suite_path: str | Path, out_dir: str | Path, *, quick: bool = Fals
         reference["baselines"], reference["bounds"] = _reference_rows(suite, configs, quick)
         reference["seconds"] = time.perf_counter() - t0
 
-    # computed while the last worker finishes (a core is free then), or after the suite
+    # computed while the experiments train (or after the suite, if there was nothing to train)
     timings = run_suite(configs, out_dir, resume=resume, workers=workers, progress=progress, device=device,
-                        address=address, while_waiting=reference_rows)
+                        address=address, alongside=reference_rows)
     train_seconds = time.perf_counter() - start
     if not reference:
         reference_rows()

@@ -52,7 +52,7 @@ def timing(r: MemberResult) -> dict:
 def train_planned(configs: list[ExperimentConfig], out_dir: Path, *, workers: int | None, resume: bool,
                   device: str, progress: bool, address: str | None, share_lanes: bool = True,
                   on_result: Callable[[list[MemberResult]], None] | None = None,
-                  while_waiting: Callable[[], object] | None = None) -> list[MemberResult]:
+                  alongside: Callable[[], object] | None = None) -> list[MemberResult]:
     """Group ``configs`` by :func:`~safe_rl.reproduction.schedule.plan` for ``workers`` cores
     and train the groups as Ray tasks, longest first, each checkpointing under ``out_dir``."""
     schedule = plan(configs, workers or len(configs), share_lanes=share_lanes)
@@ -60,21 +60,21 @@ def train_planned(configs: list[ExperimentConfig], out_dir: Path, *, workers: in
     log.info("groups: %s", ", ".join(group_name(g) for g in groups))
     checkpoints = [experiment_paths(out_dir, group_name(g))[1] for g in groups]
     return run_groups(groups, checkpoints, resume=resume, device=device, progress=progress, address=address,
-                      cpus=None if address else workers, on_result=on_result, while_waiting=while_waiting)
+                      cpus=None if address else workers, on_result=on_result, alongside=alongside)
 
 
 def run_suite(configs: list[ExperimentConfig], out_dir: str | Path, *, resume: bool = False,
               workers: int | None = None, device: str = "cpu", progress: bool = True,
               share_lanes: bool = True, address: str | None = None,
-              while_waiting: Callable[[], object] | None = None) -> list[dict]:
+              alongside: Callable[[], object] | None = None) -> list[dict]:
     """Run every experiment as Ray tasks (one core each); write records; return timings.
 
     The schedule (:func:`safe_rl.reproduction.schedule.plan`) chooses which experiments train
     as blocks of lanes of one env (:func:`~safe_rl.training.train_lanes`: the same records as
     alone), for the smallest predicted wall time on ``workers`` cores (default: this machine's,
     or the cluster's at ``address``); the groups go to Ray longest first.
-    ``share_lanes=False`` runs every experiment in its own env. ``while_waiting`` is called
-    once in this process as soon as a core is idle (see :func:`~safe_rl.reproduction.engine.run_groups`).
+    ``share_lanes=False`` runs every experiment in its own env. ``alongside`` is called
+    once in this process while the experiments train (see :func:`~safe_rl.reproduction.engine.run_groups`).
     """
     out_dir = Path(out_dir)
     if address is None:
@@ -84,7 +84,7 @@ def run_suite(configs: list[ExperimentConfig], out_dir: str | Path, *, resume: b
     start = time.perf_counter()
     results = train_planned(configs, out_dir, workers=workers, resume=resume, device=device, progress=progress,
                             address=address, share_lanes=share_lanes,
-                            on_result=lambda rs: write_records(out_dir, rs), while_waiting=while_waiting)
+                            on_result=lambda rs: write_records(out_dir, rs), alongside=alongside)
     names = [c.name for c in configs]
     timings = sorted((timing(r) for r in results), key=lambda t: names.index(t["name"]))
     log.info("suite finished in %.1f s", time.perf_counter() - start)
