@@ -194,11 +194,12 @@ def run_groups(groups: Sequence[Sequence[ExperimentConfig]], checkpoints: Sequen
 
     ``checkpoints[i]`` is group ``i``'s checkpoint file. ``on_result`` is called in this
     process with each group's results as soon as the group finishes (e.g. to write its records:
-    a later ``--resume`` then need not redo it). ``alongside`` is called once, in a thread of
-    this process, while the groups train (with one torch thread when Ray is local, so that it
-    shares the cores with the tasks instead of idling one at the end); its error, if any, is
-    raised here after the groups. A failing group cancels the others and its error is raised
-    here as the original exception.
+    a later ``--resume`` then need not redo it). ``alongside`` is this process's own work (the
+    reproduction's reference rows), run once in a thread: on local Ray it takes a core like a
+    group (the first one free once the longest groups run; the groups not yet started wait
+    for the next) and one torch thread, since a third process on busy cores slows every one
+    of them; with a cluster at ``address`` it runs at once. Its error, if any, is raised here after the groups. A failing
+    group cancels the others and its error is raised here as the original exception.
     """
     import ray
 
@@ -206,20 +207,34 @@ def run_groups(groups: Sequence[Sequence[ExperimentConfig]], checkpoints: Sequen
 
     if len(groups) != len(checkpoints):
         raise ValueError(f"{len(groups)} groups but {len(checkpoints)} checkpoints")
-    connect(address, cpus)
+    cores = max(1, int(connect(address, cpus).get("CPU", 1)))
     from ray import cloudpickle
 
     used = {c.system for g in groups for c in g}
     systems = {name: cloudpickle.dumps(SYSTEMS[name]) for name in used if name in SYSTEMS}
     tracker = _progress_actor() if progress else None
     remote = ray.remote(num_cpus=1, max_retries=0)(_task)
-    pending = {remote.remote(list(g), str(ckpt), resume, device, tracker, list(sys.path), systems): g
-               for g, ckpt in zip(groups, checkpoints)}
+    queue = list(zip(groups, checkpoints))
+    pending: dict = {}
     bars = _Bars() if progress else None
     results: list[MemberResult] = []
-    side = _Alongside(alongside, one_thread=address is None) if alongside is not None else None
+    local = address is None
+    side = _Alongside(alongside, one_thread=False) if alongside is not None and not local else None
     try:
-        while pending:
+        while queue or pending or (side is not None and side.running):
+            busy = len(pending) + (side is not None and side.running)
+            started = len(groups) - len(queue)
+            if (local and alongside is not None and side is None and busy < cores
+                    and started >= min(cores, len(groups))):  # the first core free after the longest groups
+                side = _Alongside(alongside, one_thread=True)
+                busy += 1
+            while queue and (not local or busy < cores):
+                g, ckpt = queue.pop(0)
+                pending[remote.remote(list(g), str(ckpt), resume, device, tracker, list(sys.path), systems)] = g
+                busy += 1
+            if not pending:  # only this process's own work is left
+                side.thread.join(PROGRESS_SECONDS)
+                continue
             done, _ = ray.wait(list(pending), num_returns=1, timeout=PROGRESS_SECONDS)
             for ref in done:
                 pending.pop(ref)
@@ -267,6 +282,10 @@ class _Alongside:
 
         self.thread = threading.Thread(target=run, name="safe_rl-alongside", daemon=True)
         self.thread.start()
+
+    @property
+    def running(self) -> bool:
+        return self.thread.is_alive()
 
     def join(self) -> None:
         self.thread.join()
