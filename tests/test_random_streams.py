@@ -55,6 +55,8 @@ def test_a_draw_that_would_reorder_the_stream_is_refused():
         stream.uniform(2, dtype=torch.float32)
     with pytest.raises(ValueError, match="cannot use"):
         stream.use(stream.pending + 1)
+    assert stream.uniform(0, dtype=torch.float64).numel() == 0 == RandomStream(torch.Generator()).uniform(
+        0, dtype=torch.float64).numel()
     stream.use(stream.pending)  # nothing pending: normals and other dtypes are fine again
     g = torch.Generator().manual_seed(0)
     torch.rand(4096, generator=g, dtype=torch.float64)

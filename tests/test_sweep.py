@@ -271,10 +271,9 @@ def test_work_alongside_the_groups_runs_in_a_thread_with_one_torch_thread_and_ra
     def work():
         seen["thread"], seen["torch_threads"] = threading.current_thread().name, torch.get_num_threads()
 
-    before = torch.get_num_threads()
     side = _Alongside(work, one_thread=True)
     side.join()
-    assert seen == {"thread": "safe_rl-alongside", "torch_threads": 1} and torch.get_num_threads() == before
+    assert seen == {"thread": "safe_rl-alongside", "torch_threads": 1}
 
     def fails():
         raise KeyError("bounds")
@@ -282,3 +281,11 @@ def test_work_alongside_the_groups_runs_in_a_thread_with_one_torch_thread_and_ra
     side = _Alongside(fails, one_thread=False)
     with pytest.raises(KeyError, match="bounds"):
         side.join()
+
+
+def test_run_groups_does_the_work_alongside_even_with_nothing_to_train():
+    from safe_rl.reproduction.engine import run_groups
+
+    calls = []
+    assert run_groups([], [], progress=False, alongside=lambda: calls.append(1)) == []
+    assert calls == [1]

@@ -16,6 +16,7 @@ import torch
 from safe_rl.training import ConfigError, ExperimentConfig, load_experiment, load_suite, train
 from safe_rl.training.agents import schedule
 from safe_rl.training.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from safe_rl.modules import LaneGenerators
 from safe_rl.training.loop import fingerprint
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -284,3 +285,23 @@ def test_records_written_in_batches_equal_each_trial_and_its_logged_scalars(monk
         run, field = name.split("/")
         stored = float(getattr(rec, field)[int(run[3:]), step - 1])
         assert value == stored or (value != value and stored != stored), (name, step)
+
+
+def test_a_compiled_step_is_never_shared_by_two_layouts_of_blocks():
+    """The random numbers are laid out block by block inside the graph: the same lane count split
+    into other blocks gets its own compiled step (the key names the blocks)."""
+    from safe_rl.training.agents import build_agent
+    from safe_rl.training.loop import make_training_env
+    from safe_rl.training.step import TrainingStep
+
+    a, b = small("sarsa"), small("sarsa")
+    a.name, b.name, a.runs, b.runs = "a", "b", 1, 2
+    one = dataclasses.replace(small("sarsa"), name="ab")
+    steps = []
+    for blocks, sizes in (([one], [3]), ([a, b], [1, 2])):
+        env = make_training_env(blocks, "cpu")
+        gens = LaneGenerators([torch.Generator().manual_seed(i) for i in range(len(sizes))], sizes)
+        agent = build_agent(dataclasses.replace(one, runs=3), env.base_env.system, gens, "cpu")
+        steps.append(TrainingStep(env, agent, 4, compile=True))
+    assert steps[0].agent.block_sizes == [3] and steps[1].agent.block_sizes == [1, 2]
+    assert steps[0]._fn.func is not steps[1]._fn.func

@@ -22,10 +22,11 @@ class RandomStream:
     A step can look at the uniform ``[0, 1)`` numbers it may need (:meth:`uniform`, drawn ahead
     :attr:`AHEAD` at a time) and use up only those it needed (:meth:`use`), without a generator
     call each time; :meth:`rand` takes pending numbers first. A float64 ``torch.rand`` on the
-    CPU draws its numbers one after the other, so the numbers taken from the block are exactly
-    those that drawing each request directly would give, in the same order (tested). The
-    state (:meth:`get_state`) holds the numbers drawn ahead and not yet used, so a resumed run
-    continues the same stream on any device. Normal draws (:meth:`randn`) go to the generator
+    CPU draws its numbers one after the other, so there the numbers taken from the block are
+    exactly those that drawing each request directly would give, in the same order (tested; a
+    CUDA generator's numbers depend on the sizes of the requests, so there the stream is its
+    own, the same in every run). The state (:meth:`get_state`) holds the numbers drawn ahead
+    and not yet used, so a resumed run continues the same stream. Normal draws (:meth:`randn`) go to the generator
     directly; they are refused while uniform numbers are pending (the order would change).
 
     Examples:
@@ -53,6 +54,8 @@ class RandomStream:
 
     def uniform(self, count: int, *, dtype: torch.dtype) -> torch.Tensor:
         """The next ``count`` uniform numbers (a 1-D view; not used up until :meth:`use`)."""
+        if count <= 0:
+            return torch.empty(0, dtype=dtype, device=self.generator.device)
         have = self.pending
         if self._block is not None and self._block.dtype != dtype:
             if have:
@@ -73,8 +76,8 @@ class RandomStream:
         self._used += count
 
     def rand(self, shape, *, dtype: torch.dtype) -> torch.Tensor:
-        """Uniform draws of ``shape``, used up (what ``torch.rand(shape, generator=...)`` gives):
-        the pending numbers first, the rest from the generator directly."""
+        """Uniform draws of ``shape``, used up (on the CPU what ``torch.rand(shape, generator=...)``
+        gives): the pending numbers first, the rest from the generator directly."""
         count, have = math.prod(shape), self.pending
         if not have:
             return torch.rand(shape, generator=self.generator, dtype=dtype, device=self.generator.device)
@@ -131,26 +134,23 @@ class LaneGenerators:
         self.streams = [s if isinstance(s, RandomStream) else RandomStream(s) for s in streams]
         self.sizes = [int(n) for n in sizes]
 
-    @property
-    def generators(self) -> list[torch.Generator]:
-        """Each block's ``torch.Generator``."""
-        return [s.generator for s in self.streams]
-
-    def _check(self, shape) -> tuple[int, ...]:
+    def _check(self, shape, device) -> tuple[int, ...]:
         shape = tuple(shape)
         if not shape or shape[0] != sum(self.sizes):
             raise ValueError(f"the leading dimension must be the {sum(self.sizes)} lanes, got shape {shape}")
+        if device is not None and not all(_same_device(torch.device(device), s.generator.device) for s in self.streams):
+            raise ValueError(f"the streams draw on {self.streams[0].generator.device}, not on {device}")
         return shape
 
     def rand(self, shape, *, dtype, device=None) -> torch.Tensor:
-        """Uniform ``[0, 1)`` draws, block by block."""
-        shape = self._check(shape)
+        """Uniform ``[0, 1)`` draws, block by block (``device``, if given, must be the generators')."""
+        shape = self._check(shape, device)
         parts = [s.rand((n, *shape[1:]), dtype=dtype) for s, n in zip(self.streams, self.sizes)]
         return parts[0] if len(parts) == 1 else torch.cat(parts)
 
     def randn(self, shape, *, dtype, device=None) -> torch.Tensor:
-        """Standard normal draws, block by block."""
-        shape = self._check(shape)
+        """Standard normal draws, block by block (``device``, if given, must be the generators')."""
+        shape = self._check(shape, device)
         parts = [s.randn((n, *shape[1:]), dtype=dtype) for s, n in zip(self.streams, self.sizes)]
         return parts[0] if len(parts) == 1 else torch.cat(parts)
 
@@ -176,13 +176,17 @@ class LaneGenerators:
             s.set_state(state)
 
 
+def _same_device(a: torch.device, b: torch.device) -> bool:
+    return a.type == b.type and (a.index is None or b.index is None or a.index == b.index)
+
+
 Generator = torch.Generator | LaneGenerators
 
 
 def _draw(fn, generator: Generator | None, shape, like: torch.Tensor) -> torch.Tensor:
     """``fn`` (``torch.rand`` or ``torch.randn``) from a generator or block by block."""
     if isinstance(generator, LaneGenerators):
-        return (generator.rand if fn is torch.rand else generator.randn)(shape, dtype=like.dtype)
+        return (generator.rand if fn is torch.rand else generator.randn)(shape, dtype=like.dtype, device=like.device)
     return fn(shape, generator=generator, dtype=like.dtype, device=like.device)
 
 

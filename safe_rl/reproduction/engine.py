@@ -198,8 +198,9 @@ def run_groups(groups: Sequence[Sequence[ExperimentConfig]], checkpoints: Sequen
     reproduction's reference rows), run once in a thread: on local Ray it takes a core like a
     group (the first one free once the longest groups run; the groups not yet started wait
     for the next) and one torch thread, since a third process on busy cores slows every one
-    of them; with a cluster at ``address`` it runs at once. Its error, if any, is raised here after the groups. A failing
-    group cancels the others and its error is raised here as the original exception.
+    of them; with a cluster at ``address`` it runs at once (and with no group, after none).
+    Its error, if any, is raised here after the groups. A failing group cancels the others and
+    its error is raised here as the original exception.
     """
     import ray
 
@@ -218,7 +219,7 @@ def run_groups(groups: Sequence[Sequence[ExperimentConfig]], checkpoints: Sequen
     pending: dict = {}
     bars = _Bars() if progress else None
     results: list[MemberResult] = []
-    local = address is None
+    local = not address
     side = _Alongside(alongside, one_thread=False) if alongside is not None and not local else None
     try:
         while queue or pending or (side is not None and side.running):
@@ -254,6 +255,8 @@ def run_groups(groups: Sequence[Sequence[ExperimentConfig]], checkpoints: Sequen
     finally:
         if bars is not None:
             bars.close()
+    if side is None and alongside is not None:  # nothing was left to train beside it
+        side = _Alongside(alongside, one_thread=False)
     if side is not None:
         side.join()
     return results

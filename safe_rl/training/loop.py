@@ -142,6 +142,7 @@ class _Run:
         """Take the blocks whose runs all finished out of the env (not the last one)."""
         if len(self.blocks) < 2:
             return False
+        self._write_records()  # (the kept rows are laid out by the current lanes)
         slices = lane_slices(self.blocks)
         done = [b.name for b, lanes in zip(self.blocks, slices)
                 if all(c >= self.cfg.trials for c in self.trial_counts[lanes])]
@@ -195,15 +196,17 @@ class _Run:
         lanes = torch.arange(trial.shape[0], device=self.device)
         rec.last_trial_w[lanes[last], col[last]] = out.applied[last]
 
-    #: record rows kept before they are written at once (bounds the memory they hold)
+    #: steps' record rows kept before they are written at once (bounds the memory they hold);
+    #: with a logger, the rows of this many steps (its scalars lag by no more)
     UNWRITTEN_STEPS = 256
+    UNWRITTEN_STEPS_LOGGED = 8
 
     def _record_trials(self, trial: torch.Tensor, out: StepOutcome) -> None:
         """Keep the step's record rows (``out.record``); they are written into :attr:`records` (and
         to the logger) in batches (:meth:`_write_records`), whenever the records are read or
         enough have gathered."""
         self._unwritten.append(out.record)
-        if len(self._unwritten) >= self.UNWRITTEN_STEPS:
+        if len(self._unwritten) >= (self.UNWRITTEN_STEPS if self.logger is None else self.UNWRITTEN_STEPS_LOGGED):
             self._write_records()
 
     def _write_records(self) -> None:
@@ -237,6 +240,7 @@ class _Run:
     def _stop_if_not_finite(self, out: StepOutcome, before: LaneState) -> None:
         """Raise :class:`NonFiniteStateError` naming the first lane whose state or ``L`` is not finite."""
         if bool(out.not_finite.any()):
+            self._write_records()  # (the trials finished so far are kept and logged)
             lane = int(out.not_finite.nonzero()[0, 0])
             raise NonFiniteStateError(
                 f"training stopped: lane {lane} (run {lane}) reached a non-finite state or Lyapunov value at step "

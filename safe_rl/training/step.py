@@ -9,11 +9,11 @@ step adds is the order and the per-trial running totals.
 Every random number a step may use is taken eagerly, before the step, from the experiment's
 random streams (:meth:`~safe_rl.training.agents.Agent.draws`; SARSA looks at the numbers of a
 reset lane's choice ahead and uses them up only where a lane was reset), so the step itself is
-a pure function of tensors, partial resets included. With ``compile=True`` it runs under ``torch.compile``: with a native interval (RK4 or
-Dormand-Prince) as one graph (the interval is the custom operator ``safe_rl::native_interval``
-inside it); with a torch
-interval (RK4 or dopri5, for a system written only in torch) as two graphs, before and after
-the interval, which runs as its integrator is configured (compiled RK4 chunks or eagerly).
+a pure function of tensors, partial resets included. With ``compile=True`` it runs under
+``torch.compile``: with a native interval (RK4 or Dormand-Prince) as one graph (the interval is
+the custom operator ``safe_rl::native_interval`` inside it); with a torch interval (RK4 or
+dopri5, for a system written only in torch) as two graphs, before and after the interval,
+which runs as its integrator is configured (compiled RK4 chunks or eagerly).
 """
 
 from __future__ import annotations
@@ -62,21 +62,13 @@ class StepOutcome(NamedTuple):
     """What the loop needs from a step to keep its records."""
 
     totals: torch.Tensor  # (N, 5) the running totals including this step (before the reset)
-    done: torch.Tensor  # (N,) the trial ended (goal or step limit)
-    ended: torch.Tensor  # (N,) done and the lane was still learning: a trial to record
-    terminated: torch.Tensor  # (N,) entered the goal
-    time: torch.Tensor  # (N,) the trial's time after this step (its end-time where terminated)
+    done: torch.Tensor  # (N,) the trial ended (goal or step limit); the lane was reset
     applied: torch.Tensor  # (N,) the applied parameter
     violation: torch.Tensor  # (N,) the audit flagged the step
     not_finite: torch.Tensor  # (N,) the state, L or the applied parameter is not finite
     record: torch.Tensor  # (N, len(RECORD_COLUMNS)) float64: each lane's trial record, if one ended
     any: torch.Tensor  # (3 + B,) bool: any lane done, any ended, any violation, then per block of
     #                    lanes whether one of its lanes was done (read with one sync)
-
-    def flags(self) -> tuple[bool, bool, bool]:
-        """``(any done, any ended, any violation)`` as Python bools."""
-        done, ended, violation = self.any[:3].tolist()
-        return done, ended, violation
 
 
 #: the guards a compiled step keeps: those on tensors, parameters (the weights) included
@@ -92,7 +84,8 @@ def _compiled_step(key: str, fullgraph: bool):
     Dynamo keys its cache on the code object; each ``key`` gets a private copy of the code, so
     a graph is reused only by steps with the same key: everything the step reads that is not a
     tensor is in it (every config value but the seed, the name and the lane count; the env's
-    system, its parameters, interval, step limit, integrator and audit tolerance). Tensors —
+    system, its parameters, interval, step limit, integrator and audit tolerance; the lanes of
+    each block, which the random numbers are laid out by). Tensors —
     states, weights, the per-lane value table — are inputs of the graph, and only their shapes,
     dtypes and strides are guarded (checking every config constant on every call costs more
     than a 20-lane step's arithmetic); a new lane count compiles once more under the same key.
@@ -157,7 +150,7 @@ class TrainingStep:
                         self.transition.constraint.tolerance, self.transition.constraint.certified_level,
                         dataclasses.asdict(integrator.config),
                         integrator.backend, getattr(integrator.native, "handle", None), str(self.device),
-                        self.trials))
+                        self.trials, tuple(agent.block_sizes)))
             self._fn = functools.partial(_compiled_step(key, fullgraph=whole), self)
             log.info("training step: compiled, %s (%s interval)", "one graph" if whole else
                      "two graphs around the interval", integrator.backend)
@@ -188,6 +181,9 @@ class TrainingStep:
         # choice at s' and of a reset lane's choice at its start state
         new, outcome = self._fn(state, agent.draws(state.t))
         flags = outcome.any.tolist()  # (the step's one device sync)
+        if len(flags) != 3 + len(agent.block_sizes):
+            raise RuntimeError(f"the training step returned flags for {len(flags) - 3} blocks of lanes, the agent has "
+                               f"{len(agent.block_sizes)}: a compiled step of another layout was reused")
         agent.used_draws(flags[3:])  # a reset lane's numbers only where its block had one
         return new, outcome, tuple(flags[:3])
 
@@ -236,6 +232,5 @@ class TrainingStep:
                               totals[:, ACCUMULATORS.index("ret")], totals[:, ACCUMULATORS.index("w_sum")] / steps,
                               steps, totals[:, ACCUMULATORS.index("violations")],
                               totals[:, ACCUMULATORS.index("corrections")], (~term).to(totals.dtype)), -1)
-        outcome = StepOutcome(totals, done, ended, term, nxt["time"].squeeze(-1),
-                              applied.squeeze(-1), violation.squeeze(-1), not_finite, record, flags)
+        outcome = StepOutcome(totals, done, applied.squeeze(-1), violation.squeeze(-1), not_finite, record, flags)
         return LaneState(x_next, t_next, next_action, phi_root, trial_next, acc_next), outcome
