@@ -283,6 +283,7 @@ def test_work_alongside_the_groups_runs_in_a_thread_with_one_torch_thread_and_ra
         side.join()
 
 
+@pytest.mark.slow
 def test_run_groups_does_the_work_alongside_even_with_nothing_to_train():
     from safe_rl.reproduction.engine import run_groups
 

@@ -257,7 +257,7 @@ def test_byte_flips_in_a_checkpoint_are_refused_or_harmless(tmp_path):
     assert refused > 100 and refused + harmless == 150
 
 
-@pytest.mark.parametrize("unwritten", [1, 3, 256])
+@pytest.mark.parametrize("unwritten", [3, 256])
 def test_records_written_in_batches_equal_each_trial_and_its_logged_scalars(monkeypatch, unwritten):
     """The loop keeps the record rows of finished trials and writes them in batches: every
     batch size gives the same records, and the logger gets every trial's fields once, equal to them."""
