@@ -215,15 +215,7 @@ class _Run:
             return
         rows = torch.cat(self._unwritten)
         self._unwritten.clear()
-        lanes_per_step = self._records.end_time.shape[0]
-        lane = torch.arange(lanes_per_step, device=self.device).repeat(rows.shape[0] // lanes_per_step)
-        ended = rows[:, RECORD_COLUMNS.index("ended")] > 0
-        rows, lane = rows[ended], lane[ended]
-        col = rows[:, RECORD_COLUMNS.index("trial")].long()
-        rec = self._records
-        for name in ("end_time", "ret", "mean_w", "steps", "violations", "corrections", "truncated"):
-            field = getattr(rec, name)
-            field[lane, col] = rows[:, RECORD_COLUMNS.index(name)].to(field.dtype)
+        lane, rows = self._records.write_rows(rows, RECORD_COLUMNS)
         if self.logger is not None:
             self._log_trials(lane, rows)
 

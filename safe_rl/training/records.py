@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, fields
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 import torch
@@ -40,6 +41,24 @@ class TrialRecords:
         return cls(end_time=f(), ret=f(), mean_w=f(), steps=i(), violations=i(), corrections=i(),
                    truncated=torch.zeros(runs, trials, dtype=torch.bool, device=device),
                    last_trial_w=torch.full((runs, max_steps), float("nan"), dtype=torch.float64, device=device))
+
+    def write_rows(self, rows: torch.Tensor, columns: Sequence[str]) -> tuple[torch.Tensor, torch.Tensor]:
+        """Write the trials of stacked per-lane rows; return ``(lanes, rows)`` of those written.
+
+        ``rows``: steps' ``(runs, len(columns))`` blocks one after the other; ``columns`` name
+        them and include ``ended`` (> 0 where the lane's trial ended in that step), ``trial`` (its
+        index) and every per-trial field (:data:`FLOAT_FIELDS`, :data:`INT_FIELDS`,
+        :data:`BOOL_FIELDS`, as float64: counts are exact).
+        """
+        runs = self.end_time.shape[0]
+        lane = torch.arange(runs, device=rows.device).repeat(rows.shape[0] // runs)
+        ended = rows[:, columns.index("ended")] > 0
+        rows, lane = rows[ended], lane[ended]
+        col = rows[:, columns.index("trial")].long()
+        for name in (*FLOAT_FIELDS, *INT_FIELDS, *BOOL_FIELDS):
+            field = getattr(self, name)
+            field[lane, col] = rows[:, columns.index(name)].to(field.dtype)
+        return lane, rows
 
     def lanes(self, index: slice) -> TrialRecords:
         """The records of some runs (rows), e.g. one experiment's block of a shared env."""
