@@ -26,8 +26,9 @@ class RandomStream:
     exactly those that drawing each request directly would give, in the same order (tested; a
     CUDA generator's numbers depend on the sizes of the requests, so there the stream is its
     own, the same in every run). The state (:meth:`get_state`) holds the numbers drawn ahead
-    and not yet used, so a resumed run continues the same stream. Normal draws (:meth:`randn`) go to the generator
-    directly; they are refused while uniform numbers are pending (the order would change).
+    and not yet used, so a resumed run continues the same stream. Normal draws (:meth:`randn`)
+    go to the generator directly; they are refused while uniform numbers are pending (the
+    order would change).
 
     Examples:
         >>> import torch
@@ -47,6 +48,10 @@ class RandomStream:
         self._block: torch.Tensor | None = None  # numbers drawn ahead (1-D) ...
         self._used = 0  # ... of which the first _used are used up
 
+    def _direct(self, fn, shape, dtype: torch.dtype) -> torch.Tensor:
+        """``fn`` (``torch.rand`` or ``torch.randn``) from the generator itself."""
+        return fn(shape, generator=self.generator, dtype=dtype, device=self.generator.device)
+
     @property
     def pending(self) -> int:
         """How many uniform numbers are drawn ahead and not yet used."""
@@ -63,8 +68,7 @@ class RandomStream:
                                    f"a {dtype} draw would change their order")
             self._block = None
         if have < count:
-            more = torch.rand(max(self.AHEAD, count - have), generator=self.generator, dtype=dtype,
-                              device=self.generator.device)
+            more = self._direct(torch.rand, max(self.AHEAD, count - have), dtype)
             self._block = more if not have else torch.cat((self._block[self._used:], more))
             self._used = 0
         return self._block[self._used:self._used + count]
@@ -80,12 +84,11 @@ class RandomStream:
         gives): the pending numbers first, the rest from the generator directly."""
         count, have = math.prod(shape), self.pending
         if not have:
-            return torch.rand(shape, generator=self.generator, dtype=dtype, device=self.generator.device)
+            return self._direct(torch.rand, shape, dtype)
         head = self.uniform(min(count, have), dtype=dtype)
         self.use(head.numel())
         if count > have:
-            head = torch.cat((head, torch.rand(count - have, generator=self.generator, dtype=dtype,
-                                               device=self.generator.device)))
+            head = torch.cat((head, self._direct(torch.rand, count - have, dtype)))
         return head.reshape(shape)
 
     def randn(self, shape, *, dtype: torch.dtype) -> torch.Tensor:
@@ -93,7 +96,7 @@ class RandomStream:
         if self.pending:
             raise RuntimeError(f"{self.pending} uniform numbers are pending; a normal draw now "
                                "would change the order of the stream")
-        return torch.randn(shape, generator=self.generator, dtype=dtype, device=self.generator.device)
+        return self._direct(torch.randn, shape, dtype)
 
     def get_state(self) -> dict[str, torch.Tensor]:
         """``{"generator": state, "pending": numbers drawn ahead and not used}`` (for checkpoints)."""
@@ -138,7 +141,8 @@ class LaneGenerators:
         shape = tuple(shape)
         if not shape or shape[0] != sum(self.sizes):
             raise ValueError(f"the leading dimension must be the {sum(self.sizes)} lanes, got shape {shape}")
-        if device is not None and not all(_same_device(torch.device(device), s.generator.device) for s in self.streams):
+        if device is not None and not all(_same_device(torch.device(device), s.generator.device)
+                                          for s in self.streams):
             raise ValueError(f"the streams draw on {self.streams[0].generator.device}, not on {device}")
         return shape
 

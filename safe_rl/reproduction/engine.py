@@ -234,7 +234,7 @@ def run_groups(groups: Sequence[Sequence[ExperimentConfig]], checkpoints: Sequen
                 pending[remote.remote(list(g), str(ckpt), resume, device, tracker, list(sys.path), systems)] = g
                 busy += 1
             if not pending:  # only this process's own work is left
-                side.thread.join(PROGRESS_SECONDS)
+                side.wait(PROGRESS_SECONDS)
                 continue
             done, _ = ray.wait(list(pending), num_returns=1, timeout=PROGRESS_SECONDS)
             for ref in done:
@@ -289,6 +289,10 @@ class _Alongside:
     @property
     def running(self) -> bool:
         return self.thread.is_alive()
+
+    def wait(self, seconds: float) -> None:
+        """Wait for ``fn`` to finish, at most ``seconds``."""
+        self.thread.join(seconds)
 
     def join(self) -> None:
         self.thread.join()

@@ -10,6 +10,7 @@ is random except :meth:`~Agent.draws`, so the step that calls the rest can be co
 
 from __future__ import annotations
 
+import itertools
 from abc import ABC, abstractmethod
 
 import torch
@@ -103,9 +104,7 @@ class Agent(ABC):
 
     def block_flags(self, lanes: torch.Tensor) -> torch.Tensor:
         """Per block of lanes (one experiment each), whether any of its ``lanes`` is set, ``(B,)``."""
-        starts = [0]
-        for n in self.block_sizes:
-            starts.append(starts[-1] + n)
+        starts = [0, *itertools.accumulate(self.block_sizes)]
         return torch.stack([lanes[a:b].any() for a, b in zip(starts, starts[1:])])
 
     @abstractmethod

@@ -185,7 +185,7 @@ class _Run:
         if any_violation:  # (a NaN state would make every later step unsafe)
             self._stop_if_not_finite(out, before)
         if any_ended:
-            self._record_trials(before.trial, out)
+            self._record_trials(out)
             self._trials_updated()
 
     def _record_last_trial(self, trial: torch.Tensor, out: StepOutcome) -> None:
@@ -201,7 +201,7 @@ class _Run:
     UNWRITTEN_STEPS = 256
     UNWRITTEN_STEPS_LOGGED = 8
 
-    def _record_trials(self, trial: torch.Tensor, out: StepOutcome) -> None:
+    def _record_trials(self, out: StepOutcome) -> None:
         """Keep the step's record rows (``out.record``); they are written into :attr:`records` (and
         to the logger) in batches (:meth:`_write_records`), whenever the records are read or
         enough have gathered."""
