@@ -63,3 +63,106 @@ def test_bad_system_names_are_one_line_errors(plugin, name, needle, capsys):
     assert main(["evaluate", "--system", name, "--w", "1.0"]) == 2
     err = capsys.readouterr().err
     assert needle in err and err.count("\n") == 1
+
+
+# ---- an import path names a system class and nothing else ---------------------------------------
+#: a module whose every name but ``Cart1D`` would do something if called; each writes the witness
+HOSTILE = '''
+import pathlib
+from test_custom_system import Cart1D  # noqa: F401
+
+WITNESS = pathlib.Path(__file__).with_name("witness")
+
+
+def make_system(**kwargs):
+    WITNESS.write_text("a function was called")
+
+
+class NotASystem:
+    def __init__(self, **kwargs):
+        WITNESS.write_text("a class that is not a system was built")
+
+
+class _Calls:
+    def __call__(self, **kwargs):
+        WITNESS.write_text("an instance was called")
+
+
+instance = _Calls()
+'''
+
+#: (import path, system_params, a word the one-line refusal must contain)
+HOSTILE_TARGETS = [
+    ("os:system", {"command": "touch {witness}"}, "builtin_function_or_method"),
+    ("subprocess:getoutput", {"cmd": "touch {witness}"}, "function"),
+    ("shutil:rmtree", {"path": "{victim}"}, "function"),
+    ("builtins:eval", {"source": "open('{witness}', 'w')"}, "builtin_function_or_method"),
+    ("hostile_systems:make_system", {}, "function"),
+    ("hostile_systems:NotASystem", {}, "the class NotASystem"),
+    ("hostile_systems:instance", {}, "_Calls"),
+    ("safe_rl.systems.base:ControlAffineSystem", {}, "abstract"),
+    ("os.path:join()", {}, "not of the form"),
+]
+
+
+@pytest.fixture
+def hostile(tmp_path, monkeypatch):
+    (tmp_path / "hostile_systems.py").write_text(HOSTILE)
+    victim = tmp_path / "victim"
+    victim.mkdir()
+    (victim / "keep.txt").write_text("still here")
+    monkeypatch.syspath_prepend(str(Path(__file__).parent))
+    monkeypatch.syspath_prepend(str(tmp_path))
+    yield tmp_path / "witness", victim
+    for name in [n for n in SYSTEMS if ":" in n]:
+        SYSTEMS.pop(name)
+
+
+def _params(params: dict, witness: Path, victim: Path) -> dict:
+    return {k: v.format(witness=witness, victim=victim) for k, v in params.items()}
+
+
+@pytest.mark.parametrize("target,params,needle", HOSTILE_TARGETS, ids=[t for t, _, _ in HOSTILE_TARGETS])
+def test_a_config_naming_a_non_system_runs_nothing(hostile, tmp_path, capsys, target, params, needle):
+    witness, victim = hostile
+    cfg = tmp_path / "exp.yaml"
+    cfg.write_text(json.dumps({"name": "x", "system": target, "system_params": _params(params, witness, victim),
+                               "runs": 1, "trials": 2}))
+    assert main(["train", str(cfg), "--out", str(tmp_path / "runs"), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and str(cfg) in err and "system" in err and needle in err, err
+    assert not witness.exists() and (victim / "keep.txt").is_file()
+    assert not (tmp_path / "runs").exists()  # refused before anything was written
+
+
+@pytest.mark.parametrize("target,params,needle", HOSTILE_TARGETS[:3] + HOSTILE_TARGETS[5:7],
+                         ids=[t for t, _, _ in HOSTILE_TARGETS[:3] + HOSTILE_TARGETS[5:7]])
+def test_every_command_and_sweep_override_refuses_a_non_system(hostile, tmp_path, capsys, target, params, needle):
+    witness, victim = hostile
+    for argv in (["evaluate", "--system", target, "--w", "1.0"],
+                 ["bound", "--system", target, "--grid", "3", "--directions", "4", "--family-values", "2", "--quiet"]):
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and needle in err, err
+    base = tmp_path / "base.yaml"
+    base.write_text("name: b\nruns: 1\ntrials: 2\n")
+    sweep = tmp_path / "sweep.yaml"
+    sweep.write_text(json.dumps({"base": "base.yaml", "overrides": {"system": target,
+                                                                    **{f"system_params.{k}": v for k, v in
+                                                                       _params(params, witness, victim).items()}},
+                                 "vary": {"gamma": [0.5]}}))
+    assert main(["sweep", str(sweep), "--out", str(tmp_path / "s"), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and needle in err, err
+    assert not witness.exists() and (victim / "keep.txt").is_file()
+
+
+def test_an_entry_point_naming_a_non_system_is_refused(hostile, tmp_path, monkeypatch):
+    witness, _ = hostile
+    dist = tmp_path / "hostile_dist-1.0.dist-info"
+    dist.mkdir()
+    (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: hostile-dist\nVersion: 1.0\n")
+    (dist / "entry_points.txt").write_text("[safe_rl.systems]\nsneaky = hostile_systems:make_system\n")
+    with pytest.raises(ValueError, match="not a ControlAffineSystem subclass"):
+        resolve_system("sneaky")
+    assert "sneaky" not in SYSTEMS and not witness.exists()
