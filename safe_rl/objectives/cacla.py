@@ -8,7 +8,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule
 from tensordict.utils import NestedKey
-from safe_rl.objectives.linear import TD0Loss, add_outer, learn_mask, rbf_of, reduce, td_delta
+from safe_rl.objectives.linear import TD0Loss, add_outer, learn_mask, next_keys, rbf_of, reduce, td_delta
 
 
 class CACLALoss(TD0Loss):
@@ -23,6 +23,21 @@ class CACLALoss(TD0Loss):
     With ``reduction="sum"`` (default) and networks holding one weight set per lane, each lane
     receives exactly its own update. :meth:`sgd_step` performs that update in closed form for
     linear (RBF) networks.
+
+    As a TorchRL module: :attr:`in_keys` lists what :meth:`forward` reads (the networks'
+    ``in_keys`` at the root and, for the critic, under ``"next"``; ``action``; ``("next",
+    reward)``, ``("next", terminated)``; the optional ``learn``), recomputed from ``set_keys``;
+    ``out_keys`` are ``loss_value``, ``loss_actor`` and ``td_error``, and ``select_out_keys``
+    keeps some of them. What the actor learns toward is the ``action`` key alone: the raw
+    sample (``"action"``, default) or the ``w`` applied after the safety mapping
+    (``set_keys(action=("next", "applied_param"))``).
+
+    ``functional`` is ``False``: the rules update one online actor and one online critic in
+    place (:meth:`update`), with no target network and no ensemble to ``vmap`` over, and the
+    training loop and its checkpoints hold those same networks; functional copies of the weights
+    would be a second handle on them with nothing to use it. So ``loss.parameters()`` are the
+    two networks' weights, ``get_stateful_net`` returns the network itself, and ``SoftUpdate``
+    refuses the loss (no target parameters).
 
     Args:
         actor_network: ``observation -> param_mean`` (keys configurable with ``set_keys``).
@@ -46,6 +61,12 @@ class CACLALoss(TD0Loss):
         ...              "terminated": torch.zeros(2, 1, dtype=torch.bool)}}, batch_size=[2])
         >>> sorted(loss(td).keys())
         ['loss_actor', 'loss_value', 'td_error']
+        >>> loss.set_keys(action=("next", "applied_param"))  # learn toward the applied w
+        >>> loss.in_keys
+        ['observation', ('next', 'observation'), ('next', 'applied_param'), ('next', 'reward'), ('next', 'terminated'), 'learn']
+        >>> td["next", "applied_param"] = td["action"]
+        >>> sorted(loss.select_out_keys("loss_actor")(td).keys())
+        ['loss_actor']
     """
 
     @dataclass
@@ -61,6 +82,7 @@ class CACLALoss(TD0Loss):
         learn: NestedKey = "learn"
 
     default_keys = _AcceptedKeys
+    out_keys = ["loss_value", "loss_actor", "td_error"]
 
     def __init__(self, actor_network: TensorDictModule, value_network: TensorDictModule, *,
                  gamma: float, reduction: str = "sum") -> None:
@@ -76,24 +98,29 @@ class CACLALoss(TD0Loss):
         """Whether actor and critic are RBF networks on the same grid (one ``φ(s)`` serves both)."""
         return self._shared_features
 
+    def _read_keys(self) -> list[NestedKey]:
+        k, value_in = self.tensor_keys, self.value_network.in_keys
+        return [*value_in, *next_keys(value_in), *self.actor_network.in_keys, k.action,
+                *next_keys([k.reward, k.terminated]), k.learn]
+
     def _value(self, td: TensorDictBase) -> torch.Tensor:
-        return self.value_network(td.select(*self.value_network.in_keys).clone(False)).get(self.tensor_keys.state_value)
+        return self.value_network(td.select(*self.value_network.in_keys).clone(False))[self.tensor_keys.state_value]
 
     def td_error(self, tensordict: TensorDictBase) -> torch.Tensor:
         """``δ`` per transition, ``(N, 1)``, with gradients flowing into ``V(s)`` only."""
         k = self.tensor_keys
-        nxt = tensordict.get("next")
+        nxt = tensordict["next"]
         with torch.no_grad():
             v_next = self._value(nxt)
-        return td_delta(nxt.get(k.reward), nxt.get(k.terminated), v_next, self._value(tensordict), self.gamma)
+        return td_delta(nxt[k.reward], nxt[k.terminated], v_next, self._value(tensordict), self.gamma)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         k = self.tensor_keys
         delta = self.td_error(tensordict)
         mask = learn_mask(tensordict, k.learn, delta)
         loss_value = 0.5 * mask * delta.pow(2)
-        mean = self.actor_network(tensordict.select(*self.actor_network.in_keys).clone(False)).get(k.param_mean)
-        action = tensordict.get(k.action).detach().to(mean.dtype)
+        mean = self.actor_network(tensordict.select(*self.actor_network.in_keys).clone(False))[k.param_mean]
+        action = tensordict[k.action].detach().to(mean.dtype)
         positive = (delta.detach() > 0).to(mean.dtype) * mask
         loss_actor = 0.5 * positive * (action - mean).pow(2)
         return TensorDict({"loss_value": reduce(loss_value, self.reduction),
@@ -109,12 +136,12 @@ class CACLALoss(TD0Loss):
         """
         critic, actor = self._rbf_networks()
         k = self.tensor_keys
-        nxt = tensordict.get("next")
-        obs = tensordict.get(k.observation)
+        nxt = tensordict["next"]
+        obs = tensordict[k.observation]
         phi = critic.features(obs)
         phi_actor = phi if self._shared_features else actor.features(obs)
-        return self.update(phi, phi_actor, critic.features(nxt.get(k.observation)), nxt.get(k.reward),
-                           nxt.get(k.terminated), tensordict.get(k.action), learn_mask(tensordict, k.learn, phi[..., :1]),
+        return self.update(phi, phi_actor, critic.features(nxt[k.observation]), nxt[k.reward],
+                           nxt[k.terminated], tensordict[k.action], learn_mask(tensordict, k.learn, phi[..., :1]),
                            lr_value, lr_actor)
 
     @torch.no_grad()

@@ -7,28 +7,61 @@ autograd and the optimizer, and the tests check that it equals the plain path ex
 
 from __future__ import annotations
 
+from abc import abstractmethod
+from collections.abc import Iterator
+
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule
+from tensordict.utils import NestedKey, unravel_key
 from torchrl.objectives import LossModule
 
 from safe_rl.modules.rbf import RBFNetwork
 
 
 class TD0Loss(LossModule):
-    """What CACLA and SARSA share: a checked discount, a reduction, no value estimator."""
+    """What CACLA and SARSA share: a checked discount, a reduction, no value estimator,
+    ``in_keys`` from the current keys, and ``functional = False`` (as for TorchRL's
+    ``A2CLoss(functional=False)``: the networks stay stateful submodules; the subclasses'
+    docstrings say why)."""
 
     def __init__(self, *, gamma: float, reduction: str) -> None:
         if not 0 <= gamma <= 1:
             raise ValueError(f"gamma must lie in [0, 1], got {gamma!r}")
         reduce(torch.zeros(1), reduction)  # validates the name
         super().__init__()
-        self._tensor_keys = self._AcceptedKeys()
         self.gamma = float(gamma)
         self.reduction = reduction
 
+    @property
+    def functional(self) -> bool:
+        """``False``: the networks hold their parameters (no ``<name>_params``, no target copies)."""
+        return False
+
+    def named_parameters(self, prefix: str = "", recurse: bool = True,
+                         remove_duplicate: bool = True) -> Iterator[tuple[str, torch.nn.Parameter]]:
+        """The networks' parameters, as ``nn.Module`` lists them (there are no target copies to
+        leave out); takes ``remove_duplicate``, which ``torch.func.functional_call`` passes and
+        ``LossModule.named_parameters`` does not accept."""
+        return torch.nn.Module.named_parameters(self, prefix, recurse, remove_duplicate)
+
+    @property
+    def in_keys(self) -> list[NestedKey]:
+        """Every entry :meth:`forward` reads, from the current ``tensor_keys`` and the networks'
+        ``in_keys`` (so ``set_keys`` updates it); ``learn`` is optional (all ones if absent)."""
+        return list(dict.fromkeys(unravel_key(key) for key in self._read_keys()))
+
+    @abstractmethod
+    def _read_keys(self) -> list[NestedKey]:
+        """The keys :meth:`forward` reads, in reading order (duplicates allowed)."""
+
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         """No value estimator: TD(0) targets are computed by the loss itself."""
+
+
+def next_keys(keys) -> list[NestedKey]:
+    """``("next", key)`` for each of ``keys``."""
+    return [("next", key) for key in keys]
 
 
 def rbf_of(module) -> RBFNetwork | None:

@@ -8,7 +8,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule
 from tensordict.utils import NestedKey
-from safe_rl.objectives.linear import TD0Loss, add_outer, learn_mask, rbf_of, reduce, td_delta
+from safe_rl.objectives.linear import TD0Loss, add_outer, learn_mask, next_keys, rbf_of, reduce, td_delta
 
 
 class SARSALoss(TD0Loss):
@@ -18,6 +18,18 @@ class SARSALoss(TD0Loss):
     the ε-greedy policy actually chose at ``s'`` (on-policy). An SGD step of size ``α`` on the
     loss is eq. 3 for a linear ``Q``: ``w_a ← w_a + α·δ·φ(s)``; :meth:`sgd_step` does it in
     closed form for an :class:`~safe_rl.modules.RBFNetwork` with one output per action.
+
+    As a TorchRL module: :attr:`in_keys` lists what :meth:`forward` reads (the Q network's
+    ``in_keys`` at the root and under ``"next"``; ``action`` at both; ``("next", reward)``,
+    ``("next", terminated)``; the optional ``learn``), recomputed from ``set_keys``;
+    ``out_keys`` are ``loss_qvalue`` and ``td_error``, and ``select_out_keys`` keeps some of
+    them.
+
+    ``functional`` is ``False``: eq. 3 updates one online ``Q`` in place (:meth:`update`), with
+    no target network and no ensemble to ``vmap`` over, and the training loop and its
+    checkpoints hold that same network; functional copies of its weights would be a second
+    handle on them with nothing to use it. So ``loss.parameters()`` are the network's weights,
+    ``get_stateful_net`` returns the network itself, and ``SoftUpdate`` refuses the loss.
 
     Examples:
         >>> import math, torch
@@ -33,6 +45,10 @@ class SARSALoss(TD0Loss):
         ...              "terminated": torch.zeros(1, 1, dtype=torch.bool)}}, batch_size=[1])
         >>> float(loss(td)["loss_qvalue"])
         0.5
+        >>> loss.in_keys
+        ['observation', 'action', ('next', 'observation'), ('next', 'action'), ('next', 'reward'), ('next', 'terminated'), 'learn']
+        >>> sorted(loss.select_out_keys("td_error")(td).keys())
+        ['td_error']
     """
 
     @dataclass
@@ -47,22 +63,27 @@ class SARSALoss(TD0Loss):
         learn: NestedKey = "learn"
 
     default_keys = _AcceptedKeys
+    out_keys = ["loss_qvalue", "td_error"]
 
     def __init__(self, qvalue_network: TensorDictModule, *, gamma: float, reduction: str = "sum") -> None:
         super().__init__(gamma=gamma, reduction=reduction)
         self.qvalue_network = qvalue_network
 
+    def _read_keys(self) -> list[NestedKey]:
+        k, q_in = self.tensor_keys, self.qvalue_network.in_keys
+        return [*q_in, k.action, *next_keys([*q_in, k.action, k.reward, k.terminated]), k.learn]
+
     def _q(self, td: TensorDictBase, action: torch.Tensor) -> torch.Tensor:
-        q = self.qvalue_network(td.select(*self.qvalue_network.in_keys).clone(False)).get(self.tensor_keys.action_value)
+        q = self.qvalue_network(td.select(*self.qvalue_network.in_keys).clone(False))[self.tensor_keys.action_value]
         return q.gather(-1, action.long().reshape(*q.shape[:-1], 1))
 
     def td_error(self, tensordict: TensorDictBase) -> torch.Tensor:
         """``δ`` per transition, ``(N, 1)``."""
         k = self.tensor_keys
-        nxt = tensordict.get("next")
+        nxt = tensordict["next"]
         with torch.no_grad():
-            q_next = self._q(nxt, nxt.get(k.action))
-        return td_delta(nxt.get(k.reward), nxt.get(k.terminated), q_next, self._q(tensordict, tensordict.get(k.action)),
+            q_next = self._q(nxt, nxt[k.action])
+        return td_delta(nxt[k.reward], nxt[k.terminated], q_next, self._q(tensordict, tensordict[k.action]),
                         self.gamma)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
@@ -79,11 +100,11 @@ class SARSALoss(TD0Loss):
         """
         net = self._rbf_network()
         k = self.tensor_keys
-        nxt = tensordict.get("next")
-        phi = net.features(tensordict.get(k.observation))
-        next_values = net.readout(net.features(nxt.get(k.observation)))
-        return self.update(phi, next_values, tensordict.get(k.action), nxt.get(k.action), nxt.get(k.reward),
-                           nxt.get(k.terminated), learn_mask(tensordict, k.learn, phi[..., :1]), lr)
+        nxt = tensordict["next"]
+        phi = net.features(tensordict[k.observation])
+        next_values = net.readout(net.features(nxt[k.observation]))
+        return self.update(phi, next_values, tensordict[k.action], nxt[k.action], nxt[k.reward],
+                           nxt[k.terminated], learn_mask(tensordict, k.learn, phi[..., :1]), lr)
 
     @torch.no_grad()
     def update(self, phi: torch.Tensor, next_values: torch.Tensor, action: torch.Tensor, next_action: torch.Tensor,

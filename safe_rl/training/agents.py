@@ -119,6 +119,10 @@ class Agent(ABC):
             net.weight.copy_(other.networks[name].weight[lanes])
 
 
+#: the loss's ``action`` key of ``cacla.actor_target: applied``: the ``w`` the safety transform applied
+APPLIED_TARGET = ("next", "applied_param")
+
+
 class CaclaAgent(Agent):
     """CACLA (paper eq. 4–9): Gaussian exploration around the actor; critic and actor updated
     after every step, the next action drawn afterwards (with the updated actor)."""
@@ -134,13 +138,18 @@ class CaclaAgent(Agent):
         actor_m = TensorDictModule(actor, ["observation"], ["param_mean"])
         critic_m = TensorDictModule(critic, ["observation"], ["state_value"])
         self.loss = CACLALoss(actor_m, critic_m, gamma=cfg.gamma)
-        #: the actor moves toward the applied w (after the safety mapping) or the raw action
-        self.target_is_applied = cfg.cacla.actor_target == "applied"
-        if self.target_is_applied:
-            self.loss.set_keys(action=("next", "applied_param"))
+        if cfg.cacla.actor_target == "applied":
+            self.loss.set_keys(action=APPLIED_TARGET)
         self.exploration = GaussianNoise(generator=self.streams)
         self.policy = TensorDictSequential(actor_m, self.exploration)
         self.networks = {"actor": actor, "critic": critic}
+
+    @property
+    def target_is_applied(self) -> bool:
+        """Whether the actor moves toward the applied ``w`` (after the safety mapping) rather than
+        the raw action: read from the loss's ``action`` key, the one place the choice is kept, so
+        :meth:`learn` and the loss's ``forward``/``sgd_step`` always agree."""
+        return self.loss.tensor_keys.action == APPLIED_TARGET
 
     @property
     def feature_network(self) -> RBFNetwork:
