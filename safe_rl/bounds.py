@@ -17,8 +17,8 @@ From the start state to the goal, per system (:func:`price_of_safety`, ``safe-rl
 * the learners' last-trial end-times from training records (``safe-rl bound --records``).
 
 The expensive rows are cached as JSON under ``~/.cache/safe_rl/bounds``
-(:mod:`safe_rl.result_cache`; ``$SAFE_RL_CACHE`` moves it), keyed by the system, its
-parameters, the settings and the source of the code that computes them.
+(:mod:`safe_rl.result_cache`; ``$SAFE_RL_CACHE`` moves it), keyed by everything a row
+runs through (the system, the settings, the code and C sources, the versions).
 
 Examples:
     >>> from safe_rl.bounds import double_integrator_time_optimal

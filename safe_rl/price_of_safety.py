@@ -19,32 +19,24 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from pathlib import Path
 from typing import Callable
 
 import numpy as np
 
 from safe_rl.bounds import Bound, best_constant_parameter, time_optimal_bounds
 from safe_rl.integration.integrator import IntegratorConfig
-from safe_rl.result_cache import ResultCache, source_digest
+from safe_rl.result_cache import ResultCache, computation_key
 from safe_rl.systems.base import ControlAffineSystem
-
-_HERE = Path(__file__).parent
-_SOURCES = [_HERE / n for n in ("bounds.py", "extremals.py", "time_optimal.py", "safe_family.py",
-                                "price_of_safety.py")]
-
 
 def default_integrator(system: ControlAffineSystem) -> IntegratorConfig:
     """What training uses: RK4, 40 substeps per decision, in C where the system supplies it."""
     return IntegratorConfig(method="rk4", substeps=40, chunk=40, native=system.native_system() is not None)
 
 
-def _key(system: ControlAffineSystem, row: str, **settings) -> dict:
-    import inspect
-
-    return {"row": row, "system": type(system).__name__, "params": repr(getattr(system, "params", None)),
-            "settings": settings,
-            "source": source_digest(*_SOURCES, inspect.getsourcefile(type(system)))}
+def _key(system: ControlAffineSystem, row: str, **settings) -> dict | None:
+    """Everything ``row`` runs through: this module and what it imports, the system, the settings
+    (see :func:`~safe_rl.result_cache.computation_key`)."""
+    return computation_key(row, system, modules=(__name__,), **settings)
 
 
 def _extremal_row(system, cache, use_cache, horizon, directions) -> tuple[Bound, dict]:
@@ -123,7 +115,7 @@ def _family_row(system, cache, use_cache, integrator, w_best: float, values: int
         return dataclasses.asdict(best_family_policy(system, values=values, bases=bases, integrator=integrator))
 
     r = cache.get_or_compute(_key(system, "family", values=values, bases=bases,
-                                  integrator=dataclasses.asdict(integrator)), compute, use_cache)
+                                  integrator=integrator), compute, use_cache)
     changed = sum(1 for w in r["params"] if abs(w - r["base_param"]) > 1e-12)
     return Bound("best policy of the safe family found (w chosen per decision)", r["end_time"], "achieved",
                  f"rollout over {r['values']} values with {len(bases)} constant base policies "

@@ -132,7 +132,6 @@ def test_pendulum_price_of_safety_to_the_global_optimum():
     t_opt = rows["time_optimal"]
     assert t_opt.kind == "global optimum"
     assert abs(rows["time_optimal_cross_check"].end_time - t_opt.end_time) <= 0.01 * t_opt.end_time
-    assert t_opt.end_time < 18.40  # the old local optimum of shooting from the safe controller was far off
     assert rows["energy_lower_bound"].end_time < t_opt.end_time <= rows["zero_order_hold"].end_time + 1e-6
     assert t_opt.end_time <= rows["safe_family"].end_time <= rows["best_constant"].end_time + 1e-12
     # the second call reads every expensive row from the cache

@@ -29,6 +29,11 @@ _E = (71 / 57600, 0.0, -71 / 16695, 71 / 1920, -17253 / 339200, 22 / 525, -1 / 4
 SAFETY = 0.9
 MIN_FACTOR = 0.2
 MAX_FACTOR = 5.0
+#: the smallest step tried; a lane whose step is rejected at this size cannot proceed at all
+MIN_STEP = 1e-12
+#: step attempts one lane may spend on one interval before it ends non-finite: ten times what the
+#: stiffest intervals of the shipped systems need (``tests/test_certified_set.py`` holds them to it)
+MAX_ATTEMPTS = 1_000
 
 
 def dopri5_attempt(rhs: Rhs, event: Callable | None, rtol: float, atol: float, x, k1, w, h, g0):
@@ -55,7 +60,7 @@ def dopri5_attempt(rhs: Rhs, event: Callable | None, rtol: float, atol: float, x
 
 def integrate_dopri5(rhs: Rhs, x0: torch.Tensor, w: torch.Tensor, duration: float, *,
                      event: Callable | None = None, rtol: float = 1e-6, atol: float = 1e-9,
-                     h0: torch.Tensor | None = None, max_attempts: int = 100_000,
+                     h0: torch.Tensor | None = None, max_attempts: int = MAX_ATTEMPTS,
                      attempt_fn: Callable | None = None) -> IntervalResult:
     """Integrate every lane of ``x0`` (``(N, n)``) over ``[0, duration]`` with ``w`` held.
 
@@ -67,8 +72,11 @@ def integrate_dopri5(rhs: Rhs, x0: torch.Tensor, w: torch.Tensor, duration: floa
         event: optional goal event ``(N, n) -> (N,)``, ``≤ 0`` inside the goal.
         rtol, atol: error tolerances (MATLAB's ode45 defaults are 1e-3 and 1e-6).
         h0: optional first step size per lane ``(N, 1)``, e.g. ``next_h`` of the last interval.
-        max_attempts: guard against a collapsing step size; exceeded raises ``RuntimeError``. A
-            lane whose state or derivative is not finite is not integrated: it ends NaN at once.
+        max_attempts: step attempts a lane may spend on the interval. A lane that cannot proceed
+            ends NaN (the audit fails closed on it), lane by lane, never as a batch-wide error: one
+            whose state or derivative is not finite at once; one whose next step would be no
+            larger than :data:`MIN_STEP` (the error cannot be met, or the lane crawls: a state far
+            outside every certified set); one that spends ``max_attempts``. The interval's cost is bounded whatever the state.
         attempt_fn: optional compiled ``functools.partial(dopri5_attempt, rhs, event, rtol, atol)``.
     """
     t = torch.zeros(x0.shape[0], 1, dtype=x0.dtype, device=x0.device)
@@ -85,12 +93,11 @@ def integrate_dopri5(rhs: Rhs, x0: torch.Tensor, w: torch.Tensor, duration: floa
     x_hit, t_hit = x, torch.full_like(t, duration)
     fn = attempt_fn or (lambda *a: dopri5_attempt(rhs, event, rtol, atol, *a))
     attempts = 0
+    spent = torch.zeros_like(t, dtype=torch.int64)
     while bool(active.any()):
         attempts += 1
-        if attempts > max_attempts:
-            raise RuntimeError(f"dopri5: more than {max_attempts} step attempts in one interval; "
-                               "the step size collapsed (is the vector field finite?)")
-        h_try = torch.minimum(h, duration - t).clamp_min(1e-12)
+        spent = spent + active.to(torch.int64)
+        h_try = torch.minimum(h, duration - t).clamp_min(MIN_STEP)
         x_new, k7, err, inside = fn(x, k1, w, h_try, g0)
         accept = active & (err <= 1.0)
         new = accept & inside
@@ -104,9 +111,17 @@ def integrate_dopri5(rhs: Rhs, x0: torch.Tensor, w: torch.Tensor, duration: floa
         t = torch.where(accept, t + h_try, t)
         if event is not None:
             g0 = torch.where(accept, event(x_new).unsqueeze(-1), g0)
+        # a non-finite error shrinks the step the most (it is a rejection like any other)
+        err = torch.where(torch.isnan(err), torch.full_like(err, float("inf")), err)
         factor = (SAFETY * err.clamp_min(1e-10).pow(-0.2)).clamp(MIN_FACTOR, MAX_FACTOR)
         h = torch.where(active, h_try * factor, h)
         active = active & ~hit & (t < duration * (1 - 1e-12))
+        # cannot proceed: the controller asks for a step no larger than the smallest one, or the
+        # lane has spent its attempts
+        stuck = active & ((h <= MIN_STEP) | (spent >= max_attempts))
+        if bool(stuck.any()):  # lanes that cannot proceed end NaN; the others go on
+            x = torch.where(stuck, torch.full_like(x, float("nan")), x)
+            active = active & ~stuck
     x = torch.where(hit, x_hit, x)
     return IntervalResult(x=x, hit=hit.squeeze(-1), hit_time=t_hit.squeeze(-1), attempts=attempts,
                           next_h=h)

@@ -15,11 +15,24 @@ scalar functions (``L``, events) return ``(...)``.
 
 from __future__ import annotations
 
+import math
 from abc import ABC, abstractmethod
 
 import torch
 
 from safe_rl.periodic import wrap_periodic
+
+
+def within_certified_range(lyapunov: torch.Tensor, floor: float, level: float, tolerance: float) -> torch.Tensor:
+    """``floor − tolerance ≤ L ≤ level + tolerance`` and finite: the one rule of the certified set.
+
+    Examples:
+        >>> import torch
+        >>> L = torch.tensor([0.5, 2.0, -5.0, float("nan"), float("-inf")], dtype=torch.float64)
+        >>> within_certified_range(L, -1.0, 1.0, 0.0).tolist()
+        [True, False, False, False, False]
+    """
+    return torch.isfinite(lyapunov) & (lyapunov <= level + tolerance) & (lyapunov >= floor - tolerance)
 
 
 class ControlAffineSystem(ABC):
@@ -100,13 +113,40 @@ class ControlAffineSystem(ABC):
 
     @property
     def certified_level(self) -> float:
-        """``L(start)``: the safety claims cover every state with ``L ≤`` this level.
+        """``L(start)``: the top of the certified set, ``L ≤`` this level.
 
         The start's level set is where every trial lives (``L`` never rises), and where the
-        adversarial tests sample their states; the audit flags a step that begins outside it
-        (``outside_certified_set``). A system whose claims cover a larger set overrides this.
+        adversarial tests sample their states; the audit flags a step that begins outside the
+        certified set (``outside_certified_set``). A system whose claims cover a larger set
+        overrides this.
         """
         return float(self.lyapunov(self.start_state(1, dtype=torch.float64, device="cpu")).reshape(-1)[0])
+
+    @property
+    def certified_floor(self) -> float:
+        """The bottom of the certified set, ``L ≥`` this level (``-inf``: no floor).
+
+        The certified set is ``{x finite : certified_floor ≤ L(x) ≤ certified_level}``. It must be
+        bounded: a CLF that grows without bound (``xᵀPx``, the cart-pole's) bounds it from above
+        alone; one that falls without bound in some direction (the pendulum's ``M_top − M`` as the
+        energy grows) states a floor, chosen where the controllers keep ``L`` from falling (an
+        invariant set), so that a state far out (``θ̇ = 1e60``) is never called certified.
+        """
+        return -math.inf
+
+    def in_certified_set(self, x: torch.Tensor, tolerance: float = 0.0) -> torch.Tensor:
+        """Whether each state lies in the certified set (within ``tolerance`` of ``L``), shape ``(...)``.
+
+        Examples:
+            >>> import torch
+            >>> from safe_rl.systems import Pendulum
+            >>> p = Pendulum()
+            >>> x = torch.tensor([[-3.1, 0.0], [0.0, 1e60], [float("nan"), 0.0]], dtype=torch.float64)
+            >>> p.in_certified_set(x).tolist()
+            [True, False, False]
+        """
+        return torch.isfinite(x).all(-1) & within_certified_range(
+            self.lyapunov(x), self.certified_floor, self.certified_level, tolerance)
 
     def in_safe_region(self, x: torch.Tensor) -> torch.Tensor:
         """The CLF's goal region, where ``L`` no longer has to descend (``L ≤ 0``)."""

@@ -148,6 +148,7 @@ class TrainingStep:
             key = repr((lane_key(agent.cfg), f"{type(system).__module__}.{type(system).__qualname__}",
                         repr(getattr(system, "params", None)), base.dt, base.max_steps, str(base.dtype),
                         self.transition.constraint.tolerance, self.transition.constraint.certified_level,
+                        self.transition.constraint.certified_floor,
                         dataclasses.asdict(integrator.config),
                         integrator.backend, getattr(integrator.native, "handle", None), str(self.device),
                         self.trials, tuple(agent.block_sizes)))

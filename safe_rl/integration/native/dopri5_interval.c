@@ -15,6 +15,7 @@
 
 #define DP_SAFETY 0.9
 #define DP_MIN_FACTOR 0.2
+#define DP_MIN_STEP 1e-12
 #define DP_MAX_FACTOR 5.0
 
 static const double DP_A[5][5] = {
@@ -28,9 +29,9 @@ static const double DP_B5[6] = {35.0 / 384, 0.0, 500.0 / 1113, 125.0 / 192, -218
 static const double DP_E[7] = {71.0 / 57600, 0.0, -71.0 / 16695, 71.0 / 1920, -17253.0 / 339200,
                                22.0 / 525, -1.0 / 40};
 
-/* Integrate n lanes over [0, duration] with each lane's q held. Returns 0, or -1 if a lane
- * needed more than max_attempts step attempts (the step size collapsed). A lane whose state or
- * first derivative is not finite is not integrated: its end state is NaN (no attempts). attempts_out[0]: the
+/* Integrate n lanes over [0, duration] with each lane's q held; returns 0. A lane that cannot
+ * proceed ends NaN, as in integrate_dopri5: its state or first derivative is not finite (no
+ * attempts), its next step would be no larger than DP_MIN_STEP, or it spends max_attempts. attempts_out[0]: the
  * largest number of attempts of any lane (the batched loop's count); attempts_out[1]: their sum. */
 int64_t safe_rl_dopri5_interval(int64_t n, const double *x0, const double *q, const double *c,
                                 double duration, double rtol, double atol, int64_t max_attempts,
@@ -55,10 +56,11 @@ int64_t safe_rl_dopri5_interval(int64_t n, const double *x0, const double *q, co
         double g0 = event(c, x);
         int64_t attempts = 0;
         int active = 1;
+        int stuck = 0;
         while (active) {
-            if (++attempts > max_attempts) return -1;
+            ++attempts;
             double h_try = h < duration - t ? h : duration - t;
-            if (h_try < 1e-12) h_try = 1e-12;
+            if (h_try < DP_MIN_STEP) h_try = DP_MIN_STEP;
             for (int s = 0; s < 5; s++) {
                 for (int i = 0; i < STATE_DIM; i++) {
                     double incr = 0.0;
@@ -100,11 +102,18 @@ int64_t safe_rl_dopri5_interval(int64_t n, const double *x0, const double *q, co
                 }
                 t = t + h_try;
             }
+            if (isnan(err)) err = INFINITY;  /* a non-finite error shrinks the step the most */
             double factor = DP_SAFETY * pow(err > 1e-10 ? err : 1e-10, -0.2);
             factor = factor < DP_MIN_FACTOR ? DP_MIN_FACTOR : (factor > DP_MAX_FACTOR ? DP_MAX_FACTOR : factor);
             h = h_try * factor;
             active = !hit && t < duration * (1 - 1e-12);
+            if (active && (h <= DP_MIN_STEP || attempts >= max_attempts)) {
+                stuck = 1;  /* cannot proceed (no larger step meets the error) or the budget is spent */
+                break;
+            }
         }
+        if (stuck)
+            for (int i = 0; i < STATE_DIM; i++) x[i] = NAN;
         for (int i = 0; i < STATE_DIM; i++) x_out[lane * STATE_DIM + i] = x[i];
         hit_out[lane] = (uint8_t)hit;
         time_out[lane] = t_hit;
