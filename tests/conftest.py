@@ -2,13 +2,24 @@
 
 from __future__ import annotations
 
+import atexit
 import logging
 import os
+import shutil
+import tempfile
 
 import pytest
 import torch
 
 logging.getLogger("torchrl").setLevel(logging.WARNING)
+
+# compiled graphs go to a cache of this test process's own, removed at exit: a cache shared with
+# other processes or left by earlier code (``/tmp/torchinductor_<user>``) was seen to hand a
+# compiled step results that differ from the eager step's, which a private one never did
+if "TORCHINDUCTOR_CACHE_DIR" not in os.environ:
+    _inductor_cache = tempfile.mkdtemp(prefix="safe_rl_test_inductor_")
+    os.environ["TORCHINDUCTOR_CACHE_DIR"] = _inductor_cache
+    atexit.register(shutil.rmtree, _inductor_cache, True)
 
 if os.environ.get("PYTEST_XDIST_WORKER"):  # one thread per worker: the workers already fill the cores
     torch.set_num_threads(1)

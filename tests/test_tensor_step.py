@@ -116,8 +116,12 @@ def test_the_compiled_step_equals_the_eager_step(algorithm, system, tmp_path):
 def _same_records(a, b) -> None:
     for name in ("steps", "violations", "corrections", "truncated"):
         assert torch.equal(getattr(a, name), getattr(b, name)), name
-    for name in ("end_time", "ret", "mean_w"):
+    for name in ("ret", "mean_w"):
         assert torch.allclose(getattr(a, name), getattr(b, name), rtol=0, atol=1e-8, equal_nan=True), name
+    # the compiled arithmetic differs from the eager one by rounding; where a trajectory grazes the
+    # goal inside a step, rounding can decide which sample of the step brackets the entry, which
+    # moves the located entry time by a small fraction of a substep (seen: 9.2e-6 s in one lane)
+    assert torch.allclose(a.end_time, b.end_time, rtol=0, atol=1e-4, equal_nan=True), "end_time"
     assert int(a.violations.sum()) == 0 and not a.truncated.all()
 
 
