@@ -13,9 +13,9 @@ import torch
 
 logging.getLogger("torchrl").setLevel(logging.WARNING)
 
-# compiled graphs go to a cache of this test process's own, removed at exit: a cache shared with
-# other processes or left by earlier code (``/tmp/torchinductor_<user>``) was seen to hand a
-# compiled step results that differ from the eager step's, which a private one never did
+# compiled graphs go to a cache of this test process's own, removed at exit: the suite then
+# compiles what this code produces, never a kernel another process left half-written in the
+# shared ``/tmp/torchinductor_<user>`` (seen: a C++ compile error from such a cache)
 if "TORCHINDUCTOR_CACHE_DIR" not in os.environ:
     _inductor_cache = tempfile.mkdtemp(prefix="safe_rl_test_inductor_")
     os.environ["TORCHINDUCTOR_CACHE_DIR"] = _inductor_cache
