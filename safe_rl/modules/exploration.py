@@ -103,12 +103,47 @@ class RandomStream:
         pending = torch.empty(0, dtype=torch.float64) if not self.pending else self._block[self._used:]
         return {"generator": self.generator.get_state(), "pending": pending.detach().cpu().clone()}
 
-    def set_state(self, state: dict[str, torch.Tensor]) -> None:
-        """Inverse of :meth:`get_state`."""
+    def check_state(self, state) -> None:
+        """Raise ``ValueError`` naming the part of ``state`` that :meth:`get_state` cannot have written.
+
+        The generator's state must be a 1-D ``uint8`` tensor of this generator's own size that a
+        generator of its device accepts; the pending numbers a 1-D float tensor of finite numbers
+        in ``[0, 1)`` (what ``torch.rand`` draws). Nothing is changed.
+
+        Examples:
+            >>> import torch
+            >>> stream = RandomStream(torch.Generator().manual_seed(0))
+            >>> state = stream.get_state()
+            >>> state["pending"] = torch.tensor([0.5, 1.5], dtype=torch.float64)
+            >>> stream.check_state(state)
+            Traceback (most recent call last):
+            ...
+            ValueError: a random stream's state: pending holds a number outside [0, 1) (1.5)
+        """
         if not (isinstance(state, dict) and set(state) == {"generator", "pending"}
-                and all(isinstance(v, torch.Tensor) for v in state.values()) and state["pending"].ndim == 1
-                and state["pending"].is_floating_point()):
+                and all(isinstance(v, torch.Tensor) for v in state.values())):
             raise ValueError("a random stream's state is {'generator': tensor, 'pending': 1-D float tensor}")
+        gen, pending = state["generator"], state["pending"]
+        size = self.generator.get_state().numel()
+        if gen.dtype != torch.uint8 or gen.ndim != 1 or gen.numel() != size:
+            raise ValueError(f"a random stream's state: generator is {gen.dtype} of shape {tuple(gen.shape)}, "
+                             f"expected torch.uint8 of shape ({size},)")
+        try:  # (on a probe: a refused state leaves this generator as it was)
+            torch.Generator(device=self.generator.device).set_state(gen.cpu())
+        except (RuntimeError, TypeError, ValueError) as err:
+            raise ValueError(f"a random stream's state: generator is refused by torch "
+                             f"({str(err).splitlines()[0]})") from None
+        if pending.ndim != 1 or not pending.is_floating_point():
+            raise ValueError(f"a random stream's state: pending is {pending.dtype} of shape {tuple(pending.shape)}, "
+                             "expected a 1-D float tensor")
+        bad = ~(torch.isfinite(pending) & (pending >= 0) & (pending < 1))
+        if bool(bad.any()):
+            raise ValueError(f"a random stream's state: pending holds a number outside [0, 1) "
+                             f"({pending[bad][0].item()!r})")
+
+    def set_state(self, state: dict[str, torch.Tensor]) -> None:
+        """Inverse of :meth:`get_state` (``ValueError`` for a state it cannot have written: :meth:`check_state`)."""
+        self.check_state(state)
         self.generator.set_state(state["generator"])
         pending = state["pending"].to(self.generator.device)
         self._block, self._used = (pending if pending.numel() else None), 0
@@ -172,10 +207,21 @@ class LaneGenerators:
         """Every block's stream state (for checkpoints)."""
         return [s.get_state() for s in self.streams]
 
-    def set_state(self, states: list[dict[str, torch.Tensor]]) -> None:
-        """Inverse of :meth:`get_state`."""
+    def check_state(self, states) -> None:
+        """Raise ``ValueError`` naming the stream whose state :meth:`get_state` cannot have written
+        (see :meth:`RandomStream.check_state`); nothing is changed."""
         if not isinstance(states, list) or len(states) != len(self.streams):
-            raise ValueError(f"expected {len(self.streams)} random-stream states")
+            raise ValueError(f"expected a list of {len(self.streams)} random-stream states, got "
+                             f"{len(states) if isinstance(states, list) else type(states).__name__}")
+        for i, (s, state) in enumerate(zip(self.streams, states)):
+            try:
+                s.check_state(state)
+            except ValueError as err:
+                raise ValueError(f"stream {i}: {err}") from None
+
+    def set_state(self, states: list[dict[str, torch.Tensor]]) -> None:
+        """Inverse of :meth:`get_state` (every state checked first: :meth:`check_state`)."""
+        self.check_state(states)
         for s, state in zip(self.streams, states):
             s.set_state(state)
 

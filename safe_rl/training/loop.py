@@ -27,7 +27,8 @@ from safe_rl.envs.factory import make_env
 from safe_rl.errors import NonFiniteStateError
 from safe_rl.modules.exploration import LaneGenerators, RandomStream
 from safe_rl.training.agents import Agent, build_agent
-from safe_rl.training.checkpoint import CheckpointError, check_run_state, load_checkpoint, save_checkpoint
+from safe_rl.training.checkpoint import (CheckpointError, check_run_meaning, check_run_state, load_checkpoint,
+                                        save_checkpoint)
 from safe_rl.training.config import ExperimentConfig
 from safe_rl.training.lane_groups import lane_slices, merged_config
 from safe_rl.training.records import TrialRecords
@@ -264,10 +265,9 @@ class _Run:
         finished = data.get("finished", {})
         if finished:  # the checkpoint was taken after some blocks were dropped: drop them too
             names = [b.name for b in self.all_blocks]
-            if not set(finished) < set(names):
-                raise CheckpointError(f"checkpoint names finished experiments {sorted(finished)} not in {names}")
-            self.finished = {k: TrialRecords.from_dict({f: v.to(self.device) for f, v in r.items()})
-                             for k, r in finished.items()}
+            if not (isinstance(finished, dict) and set(finished) < set(names)):
+                raise CheckpointError(f"checkpoint names finished experiments {sorted(map(str, finished))} not in "
+                                      f"{names}")
             self._build([b for b in self.all_blocks if b.name not in finished])
         check_run_state(data, self.cfg.runs, self.cfg.trials, self.env.base_env.max_steps, ACCUMULATORS)
         fresh = self.step_fn.start()  # shapes and dtypes the saved lanes must have
@@ -276,6 +276,11 @@ class _Run:
             like, got = getattr(fresh, name), saved.get(name) if isinstance(saved, dict) else None
             if not (isinstance(got, torch.Tensor) and got.shape == like.shape and got.dtype == like.dtype):
                 raise CheckpointError(f"checkpoint's lanes.{name} is not {like.dtype} of shape {tuple(like.shape)}")
+        # every value against what this experiment can produce (before anything is loaded)
+        check_run_meaning(data, agent=self.agent, env=self.env.base_env, blocks=self.all_blocks,
+                          tolerance=self.step_fn.transition.constraint.tolerance)
+        self.finished = {k: TrialRecords.from_dict({f: v.to(self.device) for f, v in r.items()})
+                         for k, r in finished.items()}
         try:
             for k, net in self.agent.networks.items():
                 net.load_state_dict(data["networks"][k])

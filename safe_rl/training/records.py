@@ -73,6 +73,84 @@ class TrialRecords:
         """Inverse of :meth:`as_dict`."""
         return cls(**{f.name: data[f.name] for f in fields(cls)})
 
+    def check_consistent(self, trials_done: torch.Tensor, *, max_steps: int, dt: float, param_low: float,
+                         param_high: float, current_steps: torch.Tensor | None = None) -> None:
+        """Raise ``ValueError`` naming the first field whose values a training run cannot have written.
+
+        A run that finished ``trials_done[i]`` trials holds a record in each of its first
+        ``trials_done[i]`` columns and nothing (NaN, 0, ``False``) after them. A record is one
+        trial of the env: 1 to ``max_steps`` decisions of reward −1 each (so ``ret = −steps``),
+        at most one violation and one correction per decision, a mean ``w`` inside
+        ``[param_low, param_high]``, and either the goal's entry time inside the last decision
+        interval or a truncation at exactly ``max_steps`` decisions (``end_time`` NaN).
+        ``last_trial_w`` holds the applied ``w`` of each decision of a run's last trial: the
+        finished one's ``steps``, or ``current_steps[i]`` of the one in progress (``None``: no
+        trial in progress), and NaN after them.
+
+        Examples:
+            >>> import torch
+            >>> rec = TrialRecords.empty(1, 2, 4, "cpu")
+            >>> rec.check_consistent(torch.tensor([0]), max_steps=4, dt=0.25, param_low=0.0, param_high=1.0)
+            >>> rec.check_consistent(torch.tensor([1]), max_steps=4, dt=0.25, param_low=0.0, param_high=1.0)
+            Traceback (most recent call last):
+            ...
+            ValueError: records.steps: run 0, trial 1: 0 decisions, expected 1 to 4
+        """
+        runs, trials = self.end_time.shape
+        device = self.end_time.device
+        done = torch.arange(trials, device=device) < trials_done.to(device).reshape(runs, 1)  # the filled columns
+        steps = self.steps.to(torch.float64)
+        # rounding of sums of decision intervals and of applied parameters: far below one interval or w
+        t_tol = 1e-9 * max_steps * dt
+        w_tol = 1e-9 * max(1.0, abs(param_low), abs(param_high))
+
+        def refuse(name: str, bad: torch.Tensor, what) -> None:
+            if bool(bad.any()):
+                i, j = (int(v) for v in bad.nonzero()[0])
+                raise ValueError(f"records.{name}: run {i}, trial {j + 1}: {what(i, j)}")
+
+        refuse("steps", done & ((self.steps < 1) | (self.steps > max_steps)),
+               lambda i, j: f"{int(self.steps[i, j])} decisions, expected 1 to {max_steps}")
+        refuse("ret", done & (self.ret != -steps),  # (NaN too) every decision is rewarded -1
+               lambda i, j: f"return {self.ret[i, j].item()!r} after {int(self.steps[i, j])} decisions of reward -1")
+        for name in ("violations", "corrections"):
+            count = getattr(self, name)
+            refuse(name, done & ((count < 0) | (count > self.steps)),
+                   lambda i, j, c=count: f"{int(c[i, j])}, expected 0 to the trial's {int(self.steps[i, j])} decisions")
+        refuse("mean_w", done & ~((self.mean_w >= param_low - w_tol) & (self.mean_w <= param_high + w_tol)),
+               lambda i, j: f"{self.mean_w[i, j].item()!r} outside the family's range [{param_low:g}, {param_high:g}]")
+        nan_end = torch.isnan(self.end_time)
+        refuse("truncated", done & (self.truncated != nan_end),
+               lambda i, j: f"{bool(self.truncated[i, j])} with end_time {self.end_time[i, j].item()!r}")
+        refuse("truncated", done & self.truncated & (self.steps != max_steps),
+               lambda i, j: f"truncated after {int(self.steps[i, j])} decisions, not at the limit of {max_steps}")
+        hit = done & ~self.truncated
+        inside = (self.end_time > (steps - 1) * dt - t_tol) & (self.end_time <= steps * dt + t_tol)
+        refuse("end_time", hit & ~inside,
+               lambda i, j: f"{self.end_time[i, j].item()!r} s, not inside its last decision interval "
+                            f"({(int(self.steps[i, j]) - 1) * dt:g}, {int(self.steps[i, j]) * dt:g}] s")
+        empty = ~done
+        for name in (*FLOAT_FIELDS, *INT_FIELDS, *BOOL_FIELDS):
+            field = getattr(self, name)
+            unset = torch.isnan(field) if name in FLOAT_FIELDS else field == 0
+            refuse(name, empty & ~unset, lambda i, j, n=name: f"{getattr(self, n)[i, j].item()!r} in a trial not yet "
+                                                              f"finished (trial counter {int(trials_done[i])})")
+        # last_trial_w: the decisions of the last trial so far
+        counter = trials_done.to(device).reshape(runs)
+        filled = torch.zeros(runs, dtype=torch.int64, device=device)
+        filled = torch.where(counter >= trials, self.steps[:, -1], filled)
+        if current_steps is not None:
+            filled = torch.where(counter == trials - 1, current_steps.to(device).reshape(runs).long(), filled)
+        w = self.last_trial_w
+        cols = torch.arange(w.shape[1], device=device) < filled.unsqueeze(-1)
+        in_range = (w >= param_low - w_tol) & (w <= param_high + w_tol)
+        bad = (cols & ~in_range) | (~cols & ~torch.isnan(w))
+        if bool(bad.any()):
+            i, j = (int(v) for v in bad.nonzero()[0])
+            raise ValueError(f"records.last_trial_w: run {i}, decision {j + 1}: {w[i, j].item()!r}; the run's last "
+                             f"trial has {int(filled[i])} decisions so far, each a w in "
+                             f"[{param_low:g}, {param_high:g}]")
+
     def save_npz(self, path: str | Path) -> None:
         """Write every field as a numpy array."""
         np.savez(path, **{k: v.cpu().numpy() for k, v in self.as_dict().items()})
