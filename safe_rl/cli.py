@@ -7,6 +7,7 @@ import dataclasses
 import json
 import math
 import sys
+from pathlib import Path
 
 
 def _finite_or_none(x: float) -> float | None:
@@ -14,7 +15,38 @@ def _finite_or_none(x: float) -> float | None:
     return x if math.isfinite(x) else None
 
 
+def _output_file(option: str, path: str, overwrite: bool) -> None:
+    """Check ``path`` as a file the command may write (before any work), or raise ``ValueError``
+    naming ``option``: its folder must exist, and it must not be a directory or a special file
+    (a FIFO would block the write); an existing file is replaced only with ``--overwrite``."""
+    import os
+
+    from safe_rl.training.config import _not_regular
+
+    if not path.strip():
+        raise ValueError(f"{option} must name a file, got ''")
+    out = Path(path)
+    try:
+        kind = _not_regular(os.stat(out).st_mode)
+    except FileNotFoundError:
+        kind = None
+    except OSError as err:
+        raise ValueError(f"{option} {out}: cannot use it ({err.strerror})") from None
+    else:
+        if kind is not None:
+            raise ValueError(f"{option} {out} is {kind}; name a file to write")
+        if not overwrite:
+            raise ValueError(f"{option} {out} exists; --overwrite replaces it")
+    if not out.parent.is_dir():
+        raise ValueError(f"{option} {out}: no folder {out.parent}")
+
+
 def _evaluate(args: argparse.Namespace) -> int:
+    if not math.isfinite(args.w):  # a person typed it: say what the library would do instead of doing it
+        raise ValueError(f"--w must be a finite number, got {args.w!r}; the env would map it (NaN to the system's "
+                         "fallback parameter, -inf and +inf to the ends of its range): pass the number you mean")
+    if args.plot is not None:
+        _output_file("--plot", args.plot, args.overwrite)
     from safe_rl.evaluation import plot_rollout, rollout_constant
     from safe_rl.integration.integrator import IntegratorConfig
 
@@ -42,8 +74,6 @@ def _evaluate(args: argparse.Namespace) -> int:
 
 
 def _train(args: argparse.Namespace) -> int:
-    from pathlib import Path
-
     from safe_rl.reproduction.runner import experiment_paths
     from safe_rl.training import load_experiment, train
 
@@ -109,8 +139,6 @@ def _make_logger(kind: str, name: str, folder):
 
 
 def _reproduce(args: argparse.Namespace) -> int:
-    from pathlib import Path
-
     from safe_rl.reproduction import reproduce
 
     summary = reproduce(args.config, args.out, quick=args.quick, resume=args.resume, workers=args.workers,
@@ -124,12 +152,10 @@ def _reproduce(args: argparse.Namespace) -> int:
 
 
 def _sweep(args: argparse.Namespace) -> int:
-    from pathlib import Path
-
+    from safe_rl.reproduction.engine import check_workers
     from safe_rl.sweeps import run_sweep
 
-    if args.workers is not None and args.workers < 1:
-        raise ValueError(f"--workers must be >= 1, got {args.workers}")
+    check_workers(args.workers)
     rows = run_sweep(args.sweep, args.out, resume=args.resume, address=args.address, workers=args.workers,
                      progress=not args.no_progress)
     out = Path(args.out)
@@ -141,13 +167,45 @@ def _sweep(args: argparse.Namespace) -> int:
     return 0
 
 
+def _learner_end_times(path: Path):
+    """The ``(runs, trials)`` end-times of a records file for ``bound --records`` (only that field
+    is read: a file of ``safe-rl train``, or one holding just ``end_time``); ``ValueError`` naming
+    the file for anything else, including a special file and an archive that unpacks too large."""
+    import zipfile
+
+    import numpy as np
+
+    from safe_rl.training.config import open_regular_file
+    from safe_rl.training.records import MAX_RECORDS_BYTES
+
+    if not path.exists():
+        raise ValueError(f"--records: no such file {path}")
+    try:
+        fh = open_regular_file(path)
+    except ValueError as err:
+        raise ValueError(f"--records: {err}") from None
+    with fh:
+        try:
+            data = np.load(fh, allow_pickle=False)
+            if not isinstance(data, np.lib.npyio.NpzFile):
+                raise ValueError("a single array, not an npz archive of fields")
+            with data:
+                unpacked = sum(info.file_size for info in data.zip.infolist())
+                if unpacked > MAX_RECORDS_BYTES:  # checked before unpacking: a small file may unpack to gigabytes
+                    raise ValueError(f"unpacks to {unpacked:,} bytes, more than the {MAX_RECORDS_BYTES:,} allowed")
+                end = np.asarray(data["end_time"], dtype=np.float64)
+            if end.ndim != 2 or end.shape[1] < 1:
+                raise ValueError(f"end_time has shape {end.shape}, expected (runs, trials)")
+        except (OSError, KeyError, ValueError, TypeError, EOFError, zipfile.BadZipFile) as err:
+            raise ValueError(f"--records: {path} is not a records file of safe-rl train ({err})") from None
+    return end
+
+
 #: the most each size option of ``safe-rl bound`` may ask for (minutes of work at most here)
 BOUND_LIMITS = {"intervals": 2000, "directions": 1_000_000, "family_values": 257}
 
 
 def _bound(args: argparse.Namespace) -> int:
-    from pathlib import Path
-
     import numpy as np
 
     from safe_rl.bounds import Bound
@@ -163,15 +221,7 @@ def _bound(args: argparse.Namespace) -> int:
     learners = []
     for path in args.records:  # read first: a bad file fails before minutes of computing
         path = Path(path)
-        if not path.is_file():
-            raise ValueError(f"--records: no such file {path}")
-        try:
-            with np.load(path, allow_pickle=False) as data:
-                end = np.asarray(data["end_time"], dtype=np.float64)
-            if end.ndim != 2 or end.shape[1] < 1:
-                raise ValueError(f"end_time has shape {end.shape}, expected (runs, trials)")
-        except (OSError, KeyError, ValueError) as err:
-            raise ValueError(f"--records: {path} is not a records file of safe-rl train ({err})") from None
+        end = _learner_end_times(path)
         last = end[:, -1]
         learners.append(Bound(f"learner {path.parent.name}, trial {end.shape[1]} (mean of {end.shape[0]} runs)",
                               float(np.nanmean(last)), "achieved", f"std {np.nanstd(last):.3f} s", "learner"))
@@ -194,9 +244,8 @@ def _bound(args: argparse.Namespace) -> int:
 
 
 def _plot(args: argparse.Namespace) -> int:
-    from pathlib import Path
-
     from safe_rl.reproduction.report import plot_learning_curve
+    from safe_rl.training.config import open_regular_file
     from safe_rl.training.records import TrialRecords
 
     refs = []
@@ -208,15 +257,13 @@ def _plot(args: argparse.Namespace) -> int:
             refs.append((label, float(value)))
         except ValueError:
             raise ValueError(f"--ref expects LABEL=SECONDS, got {item!r}") from None
-    path, out = Path(args.records), Path(args.out)
-    if out.exists() and not args.overwrite:
-        raise ValueError(f"--out {out} exists; --overwrite replaces it")
-    if not out.parent.is_dir():
-        raise ValueError(f"--out {out}: no folder {out.parent}")
-    try:
-        records = TrialRecords.load_npz(path)
-    except (OSError, KeyError, ValueError) as err:
-        raise ValueError(f"{path} is not a records file of safe-rl train ({err})") from None
+    path = Path(args.records)
+    _output_file("--out", args.out, args.overwrite)
+    with open_regular_file(path) as fh:  # a directory, FIFO or device is refused by name
+        try:
+            records = TrialRecords.load_npz(fh)
+        except (OSError, KeyError, ValueError) as err:
+            raise ValueError(f"{path} is not a records file of safe-rl train ({err})") from None
     plot_learning_curve(records, args.out, args.title or path.parent.name, refs)
     s = records.summary()
     print(f"{args.out}: {s['runs']} runs x {records.end_time.shape[1]} trials, last trial {s['mean']:.3f} s, "
@@ -232,13 +279,16 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
     ev = sub.add_parser("evaluate", help="roll out a constant-parameter base controller from the start state")
     ev.add_argument("--system", default="pendulum", metavar="NAME", help=systems)
-    ev.add_argument("--w", type=float, required=True, help="controller parameter the agent sends every step")
+    ev.add_argument("--w", type=float, required=True,
+                    help="controller parameter the agent sends every step (finite: the env would map NaN and "
+                         "±inf, the command refuses them)")
     ev.add_argument("--integrator", default="dopri5", choices=("dopri5", "rk4"))
     ev.add_argument("--rtol", type=float, default=1e-6, help="dopri5 relative tolerance")
     ev.add_argument("--atol", type=float, default=1e-9, help="dopri5 absolute tolerance")
     ev.add_argument("--substeps", type=int, default=40, help="rk4 steps per decision interval")
     ev.add_argument("--json", action="store_true", help="print one JSON object")
     ev.add_argument("--plot", metavar="PNG", help="write θ(t), θ̇(t), u(t), L(t) to this file")
+    ev.add_argument("--overwrite", action="store_true", help="replace --plot if it exists")
     ev.set_defaults(func=_evaluate)
 
     tr = sub.add_parser("train", help="train one experiment from a YAML config")

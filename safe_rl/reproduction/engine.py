@@ -7,12 +7,14 @@ experiment, or lane-compatible experiments that share one env, see
 this process, which writes them (so a cluster's nodes need ``out_dir`` on a shared filesystem
 only for mid-run resumes, not for the results).
 
-Ray runs locally by default (``ray.init`` with this machine's cores: nothing to start by hand);
-``address`` joins a running cluster (``"auto"`` or ``"ray://host:10001"``). If the driver is
-killed, Ray ends its tasks with it, so a ``--resume`` never races an orphaned worker on the same
-checkpoint. Progress and per-trial metrics (the recent end-time, violations and corrections of
-each group, as a TorchRL-style logger inside the task sees them) reach the driver through a small
-Ray actor that every task updates; the driver shows them on the progress bars.
+Ray runs locally by default (``ray.init`` with this machine's cores: nothing to start by hand; a
+``$TMPDIR`` too long for Ray's Unix socket paths moves its sessions to a short folder under
+``/tmp``, with a warning); ``address`` joins a running cluster (``"auto"`` or
+``"ray://host:10001"``). If the driver is killed, Ray ends its tasks with it, so a ``--resume``
+never races an orphaned worker on the same checkpoint. Progress and per-trial metrics (the recent
+end-time, violations and corrections of each group, as a TorchRL-style logger inside the task
+sees them) reach the driver through a small Ray actor that every task updates; the driver shows
+them on the progress bars.
 """
 
 from __future__ import annotations
@@ -55,6 +57,7 @@ def connect(address: str | None = None, cpus: int | None = None) -> dict:
     """
     import ray
 
+    check_workers(cpus)
     if address:
         _check_reachable(address)
     if not ray.is_initialized():
@@ -69,9 +72,78 @@ def connect(address: str | None = None, cpus: int | None = None) -> dict:
                 raise ValueError(f"--address {address}: cannot join a Ray cluster ({err})") from None
         else:
             cores = cpus or os.cpu_count() or 1
+            temp_dir = _short_ray_temp_dir()
+            if temp_dir is not None:
+                kwargs["_temp_dir"] = temp_dir
             # a small object store: results are a few MB of records
             ray.init(num_cpus=cores, object_store_memory=100 * 1024**2, **kwargs)
     return ray.cluster_resources()
+
+
+def check_workers(workers: int | None) -> None:
+    """``ValueError`` (naming ``--workers``) unless ``workers`` is ``None`` or an integer >= 1: a
+    count of 0 must not fall through to "every core".
+
+    Examples:
+        >>> check_workers(0)
+        Traceback (most recent call last):
+        ...
+        ValueError: --workers must be an integer >= 1, got 0
+    """
+    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
+        raise ValueError(f"--workers must be an integer >= 1, got {workers!r}")
+
+
+#: the longest path a Unix socket may have (``sun_path`` holds 108 bytes on Linux, 104 on macOS,
+#: one of them the terminating zero)
+AF_UNIX_PATH_MAX = 103 if sys.platform == "darwin" else 107
+#: the longest socket path local Ray makes below its temp root (``ray/<session>/sockets/<name>``, the
+#: session named by date, time, microseconds and pid; room left for a numbered suffix)
+_RAY_SOCKET_TAIL = os.path.join("ray", "session_2000-01-01_00-00-00_000000_4194304", "sockets", "plasma_store.99")
+
+
+def _ray_temp_root() -> str:
+    """The folder local Ray keeps its sessions under when nothing is passed: ``$RAY_TMPDIR``, else
+    ``$TMPDIR`` (on Linux), else ``/tmp``."""
+    if os.environ.get("RAY_TMPDIR"):
+        return os.environ["RAY_TMPDIR"]
+    if sys.platform.startswith("linux") and os.environ.get("TMPDIR"):
+        return os.environ["TMPDIR"]
+    return "/tmp"
+
+
+def _short_ray_temp_dir() -> str | None:
+    """``None`` where local Ray's socket paths fit below :func:`_ray_temp_root`; else a short folder
+    under ``/tmp`` for Ray's sessions (with a warning), so that a long ``$TMPDIR`` does not make
+    ``ray.init`` fail on the socket path limit.
+
+    The folder is this user's ``/tmp/safe_rl-ray-<uid>`` (reused, as Ray reuses ``/tmp/ray``) if
+    it is a directory this user owns (not a link: another user cannot plant it), else a fresh
+    one; one line naming the variable if ``/tmp`` cannot hold either. (Ray opens the folder's
+    permissions to every user, as it does for ``/tmp/ray``.)
+    """
+    import stat
+    import tempfile
+
+    root = _ray_temp_root()
+    if sys.platform == "win32" or len(os.path.join(root, _RAY_SOCKET_TAIL).encode()) <= AF_UNIX_PATH_MAX:
+        return None
+    variable = "RAY_TMPDIR" if os.environ.get("RAY_TMPDIR") else "TMPDIR"
+    folder = f"/tmp/safe_rl-ray-{os.getuid()}"
+    try:
+        try:
+            os.mkdir(folder, 0o700)
+        except FileExistsError:
+            pass
+        info = os.lstat(folder)  # not a link, not someone else's
+        if not (stat.S_ISDIR(info.st_mode) and info.st_uid == os.getuid()):
+            folder = tempfile.mkdtemp(prefix="safe_rl-ray-", dir="/tmp")
+    except OSError as err:
+        raise ValueError(f"${variable} ({len(root.encode())} bytes) is too long for the socket paths of local Ray "
+                         f"(at most {AF_UNIX_PATH_MAX} bytes each) and /tmp cannot hold a shorter folder "
+                         f"({err.strerror or err}); set {variable} to a shorter folder") from None
+    log.warning("$%s is too long for the socket paths of local Ray; its sessions go under %s", variable, folder)
+    return folder
 
 
 def _check_reachable(address: str, seconds: float = 5.0) -> None:

@@ -7,6 +7,7 @@ import logging
 import time
 from pathlib import Path
 
+from safe_rl.reproduction.engine import check_workers
 from safe_rl.reproduction.report import table_rows, write_figures, write_table
 from safe_rl.reproduction.runner import load_records, quick_configs, run_suite
 from safe_rl.systems.registry import make_system
@@ -28,6 +29,7 @@ def reproduce(suite_path: str | Path, out_dir: str | Path, *, quick: bool = Fals
         >>> from safe_rl.reproduction import reproduce
         >>> summary = reproduce("configs/table1.yaml", "/tmp/quick", quick=True, progress=False)  # doctest: +SKIP
     """
+    check_workers(workers)  # before anything is read or written (0 must not mean every core)
     suite, configs = load_suite(suite_path)
     if quick:
         configs = quick_configs(configs)

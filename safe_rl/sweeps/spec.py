@@ -271,7 +271,7 @@ def load_sweep(path: str | Path) -> Sweep:
     bases = []
     for name in bases_named:
         base_path = path.parent / name
-        if not base_path.is_file():
+        if not base_path.exists():  # anything else but a regular file is refused by name when read
             raise ConfigError(f"{path}: base: no such file {base_path}")
         bases += load_suite(base_path)[1] if is_suite(base_path) else [load_experiment(base_path)]
     names = [b.name for b in bases]

@@ -61,7 +61,7 @@ import torch
 from safe_rl.systems.base import ControlAffineSystem
 from safe_rl.systems.cart_pole_feasibility import FeasibilityCertificate, certify_descent_feasible
 from safe_rl.systems.clf_interval import admissible_interval
-from safe_rl.systems.params import require_positive, require_positive_int, resolve_params
+from safe_rl.systems.params import MAX_DECISION_INTERVAL, require_positive, require_positive_int, resolve_params
 
 POSITION, VELOCITY, ANGLE, RATE = 0, 1, 2, 3
 
@@ -95,7 +95,8 @@ class CartPoleParams:
     def validate(self) -> None:
         """Raise ``ValueError`` naming the first impossible value."""
         require_positive(self, "cart_mass", "pole_mass", "pole_length", "gravity", "force_max", "track_half_length",
-                         "velocity_weight", "start_offset", "goal_level", "gain_low", "gain_high", "decision_interval")
+                         "velocity_weight", "start_offset", "goal_level", "gain_low", "gain_high")
+        require_positive(self, "decision_interval", most=MAX_DECISION_INTERVAL)
         require_positive_int(self, "max_steps")
         if not self.velocity_weight > 1:
             raise ValueError(f"velocity_weight must be > 1 (it keeps b = k_E·E + k_v/D > 0), got {self.velocity_weight!r}")

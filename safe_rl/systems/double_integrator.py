@@ -35,7 +35,8 @@ from scipy.linalg import solve_continuous_are
 
 from safe_rl.systems.base import ControlAffineSystem
 from safe_rl.systems.clf_interval import admissible_interval
-from safe_rl.systems.params import require_positive, require_positive_int, resolve_params
+from safe_rl.systems.params import (MAX_DECISION_INTERVAL, require_finite, require_positive, require_positive_int,
+                                    resolve_params)
 
 POSITION = 0
 VELOCITY = 1
@@ -62,10 +63,9 @@ class DoubleIntegratorParams:
 
     def validate(self) -> None:
         """Raise ``ValueError`` naming the first impossible value."""
-        require_positive(self, "u_max", "q_position", "q_velocity", "r", "goal_radius", "descent_rate",
-                         "decision_interval")
-        if not math.isfinite(self.start_position):
-            raise ValueError(f"start_position must be finite, got {self.start_position!r}")
+        require_positive(self, "u_max", "q_position", "q_velocity", "r", "goal_radius", "descent_rate")
+        require_positive(self, "decision_interval", most=MAX_DECISION_INTERVAL)
+        require_finite(self, "start_position")
         require_positive_int(self, "max_steps")
 
 

@@ -23,7 +23,8 @@ import torch
 
 from safe_rl.periodic import wrap_periodic
 from safe_rl.systems.base import ControlAffineSystem
-from safe_rl.systems.params import require_positive, require_positive_int, resolve_params
+from safe_rl.systems.params import (MAX_DECISION_INTERVAL, require_nonnegative, require_positive,
+                                    require_positive_int, resolve_params)
 
 THETA = 0
 THETA_DOT = 1
@@ -59,14 +60,11 @@ class PendulumParams:
 
     def validate(self) -> None:
         """Raise ``ValueError`` naming the first impossible value."""
-        require_positive(self, "mass", "length", "gravity", "u_max", "eps_dot", "goal_radius", "decision_interval")
-        if not 0 < self.param_low_fraction <= 1:
-            raise ValueError(f"param_low_fraction must lie in (0, 1], got {self.param_low_fraction!r}")
-        if self.dissipation_gain < 0:
-            raise ValueError(f"dissipation_gain must be >= 0, got {self.dissipation_gain!r}")
+        require_positive(self, "mass", "length", "gravity", "u_max", "eps_dot", "goal_radius")
+        require_positive(self, "decision_interval", most=MAX_DECISION_INTERVAL)
+        require_positive(self, "param_low_fraction", most=1.0)
+        require_nonnegative(self, "dissipation_gain", "damping")
         require_positive_int(self, "max_steps")
-        if not (math.isfinite(self.damping) and self.damping >= 0):
-            raise ValueError(f"damping must be a finite number >= 0, got {self.damping!r}")
         top_speed = 2 * math.sqrt(self.gravity / self.length)  # the largest |θ̇| below G2
         if self.damping * top_speed >= self.u_max:
             raise ValueError(f"damping must stay below u_max / (2·√(g/l)) = {self.u_max / top_speed:.4g} so that "
@@ -135,6 +133,20 @@ class Pendulum(ControlAffineSystem):
         return torch.tensor([self.params.u_max], dtype=torch.float64)
 
     # ---- energy, CLF, regions -----------------------------------------------------------------
+    #: the certified set holds energies up to this multiple of M_top (see :attr:`certified_floor`)
+    certified_energy_factor: float = 10.0
+
+    @property
+    def certified_floor(self) -> float:
+        """``L ≥ −(factor − 1)·M_top``: the energy cap of the certified set, ``M ≤ factor·M_top``.
+
+        ``L = M_top − M`` falls without bound as the energy grows, so the start's level set alone
+        holds every fast state. Above ``M_top`` every member of the family applies the
+        dissipation law, which lowers ``M``: the set below any energy cap is invariant. The cap
+        is chosen well above every state a trial reaches and above the RBF feature box.
+        """
+        return -(self.certified_energy_factor - 1.0) * self.energy_top
+
     def energy(self, x: torch.Tensor) -> torch.Tensor:
         """Mechanical energy ``M = (g/l)(1 + cos θ) + ½θ̇²`` (eq. 11)."""
         return self._energy(x[..., THETA], x[..., THETA_DOT])

@@ -70,6 +70,14 @@ class RawTorque(ControlAffineSystem):
     def in_safe_region(self, x):
         return self.system.in_safe_region(x)
 
+    @property
+    def certified_level(self) -> float:
+        return self.system.certified_level
+
+    @property
+    def certified_floor(self) -> float:
+        return self.system.certified_floor
+
     def goal_event(self, x):
         return self.system.goal_event(x)
 
