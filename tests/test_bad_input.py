@@ -531,3 +531,22 @@ def test_a_short_tmpdir_leaves_ray_alone(monkeypatch):
     info = os.lstat(folder)
     assert stat.S_ISDIR(info.st_mode) and info.st_uid == os.getuid()
     assert engine._short_ray_temp_dir() == folder  # the same folder next time, not one more
+
+
+def test_a_sweep_manifest_that_is_a_fifo_or_a_device_is_refused_on_resume(tmp_path, capsys):
+    import os
+
+    (tmp_path / "base.yaml").write_text("name: b\nruns: 1\ntrials: 2\n")
+    sweep = tmp_path / "sweep.yaml"
+    sweep.write_text("base: base.yaml\nvary: {gamma: [0.5]}\n")
+    for kind in ("fifo", "device"):
+        out = tmp_path / f"out_{kind}"
+        out.mkdir()
+        manifest = out / "sweep.json"
+        if kind == "fifo":
+            os.mkfifo(manifest)
+        else:
+            manifest.symlink_to("/dev/zero")
+        assert main(["sweep", str(sweep), "--out", str(out), "--resume", "--no-progress"]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and "sweep.json" in err, err

@@ -27,10 +27,13 @@ from safe_rl.reproduction.engine import MemberResult, connect
 from safe_rl.reproduction.runner import experiment_paths, train_planned, write_records
 from safe_rl.sweeps.report import paper_fit, point_row, write_effects, write_paper_fit, write_summary
 from safe_rl.sweeps.spec import Sweep, SweepPoint, load_sweep
+from safe_rl.training.config import read_regular_file
 
 log = logging.getLogger(__name__)
 
 MANIFEST = "sweep.json"
+#: a manifest or a point's result.json is a few kB: a larger one (or a device, a FIFO) is not ours
+MAX_MANIFEST_BYTES = 10_000_000
 
 
 def _write_json(path: Path, data) -> None:
@@ -58,7 +61,7 @@ def _check_out(out_dir: Path, sweep: Sweep, resume: bool) -> None:
     if not resume:
         raise ValueError(f"{out_dir} holds a sweep already; --resume continues it (or give a new folder)")
     try:
-        digest = json.loads(manifest.read_text())["digest"]
+        digest = json.loads(read_regular_file(manifest, MAX_MANIFEST_BYTES))["digest"]
     except (OSError, ValueError, KeyError, TypeError) as err:
         raise ValueError(f"--resume: {manifest} is unreadable ({err}); it was not written by safe-rl sweep") from None
     if digest != sweep.digest:
@@ -73,7 +76,7 @@ def finished(out_dir: Path, point: SweepPoint) -> dict | None:
     if not (result.is_file() and records.is_file()):
         return None
     try:
-        return json.loads(result.read_text())
+        return json.loads(read_regular_file(result, MAX_MANIFEST_BYTES))
     except (OSError, ValueError):
         return None
 
