@@ -104,7 +104,8 @@ def test_filter_transform_logs_every_intervention_and_keeps_the_clf(name, alpha)
     env, violations, rows = _filtered_env_rollout(name, alpha)
     assert raw_violations > 0 and violations == 0
     flt = env.transform[-1]
-    assert isinstance(env.base_env.system, CLFFilteredTorque) and env.base_env.system.alpha == alpha
+    assert type(env.base_env.system) is RawTorque and isinstance(flt.filtered_system, CLFFilteredTorque) \
+        and flt.filtered_system.alpha == alpha
     safe = CLFFilteredTorque(env.base_env.system.system, alpha)
     low, high = safe.param_low, safe.param_high
     interventions = 0

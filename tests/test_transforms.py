@@ -107,6 +107,33 @@ def test_per_lane_value_tables():
         constrained(3, DiscreteParameter(table)).action_spec
 
 
+def test_specs_come_through_transform_action_spec_and_leave_the_base_env_alone():
+    env = constrained(3, DiscreteParameter([0.1 * U_MAX, U_MAX]))
+    base_spec = env.base_env.full_action_spec.clone()
+    assert env.action_spec.space.n == 2  # the index the policy sends
+    assert env.base_env.full_action_spec == base_spec  # the env's own range, unchanged
+    bounded = constrained(3).action_spec
+    assert bounded.space.low.unique().item() == LOW and bounded.space.high.unique().item() == HIGH
+    for cls in (LyapunovConstraint, DiscreteParameter):  # TorchRL's hook for actions, not an edit of the input spec
+        assert "transform_action_spec" in vars(cls) and "transform_input_spec" not in vars(cls)
+
+
+def test_a_partial_reset_audits_the_lanes_it_restarts_and_the_next_step_every_lane():
+    env = constrained(3)
+    td = env.reset()
+    td = env.step(td.set("action", torch.full((3, 1), U_MAX, dtype=torch.float64)))["next"]
+    td = td.exclude("reward", "done", "terminated", "truncated")
+    obs = td["observation"].clone()
+    obs[0, 0] = math.nan  # a caller hands the stateless env a broken state for a lane it keeps
+    td["observation"] = obs
+    out = env.reset(td.set("_reset", torch.tensor([[False], [True], [False]])))
+    for key, value in env.transform[0].reset_audit(P.start_state(1)).items():
+        assert torch.equal(out[key][1:2], value), key
+    nxt = env.step(out.set("action", torch.full((3, 1), U_MAX, dtype=torch.float64)))["next"]
+    assert nxt["lyapunov_violation"].squeeze(-1).tolist() == [True, False, False]
+    assert nxt["outside_certified_set"].squeeze(-1).tolist() == [True, False, False]
+
+
 def test_bad_constructor_arguments():
     with pytest.raises(ValueError, match="tolerance"):
         LyapunovConstraint(P, tolerance=-1.0)
@@ -207,7 +234,7 @@ def test_violation_check_near_the_separatrix(config, safe):
 def test_audit_fails_closed_on_non_finite_states(system, method, native):
     """A NaN, infinite or overflowing state handed to the stateless env is flagged, never passed as
     safe, and outside the certified set; dopri5 ends such lanes NaN at once rather than spending
-    its 100 000 step attempts."""
+    its step attempts."""
     import safe_rl
 
     cfg = IntegratorConfig(method=method, substeps=40, chunk=40, native=native and system == "pendulum")

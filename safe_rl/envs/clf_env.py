@@ -50,6 +50,14 @@ class CLFEnv(EnvBase):
     line of defence; wrap it in :class:`~safe_rl.transforms.LyapunovConstraint` (as
     :func:`safe_rl.make_env` does) to accept any action and count the corrections.
 
+    The env integrates its own ``system``'s closed loop, unless a step's input carries another
+    feedback law under :attr:`feedback_key` (a non-tensor entry): then that step integrates it.
+    This is how :class:`~safe_rl.transforms.CLFSafetyFilter` acts inside the integrator: its
+    inverse hands the filtered loop to every step that passes through it, and nothing is
+    installed in the env, so a step integrates the filtered loop exactly when a filter is in the
+    stack that steps (clones, copies, ``Compose``, inserting or popping transforms, several
+    stacks on one env).
+
     Examples:
         >>> import torch
         >>> from safe_rl.envs import CLFEnv
@@ -60,6 +68,9 @@ class CLFEnv(EnvBase):
         >>> env.step(td)["next", "time"].squeeze(-1).tolist()
         [0.25, 0.25, 0.25, 0.25]
     """
+
+    #: the step-input entry that carries a feedback law for that step (see :meth:`step_tensors`)
+    feedback_key = "_feedback"
 
     def __init__(self, system: ControlAffineSystem, num_envs: int = 1, *,
                  integrator: IntegratorConfig | None = None, device: torch.device | str = "cpu",
@@ -91,21 +102,25 @@ class CLFEnv(EnvBase):
                           event_columns=system.goal_event_columns, native=native, device=self.device,
                           dtype=self.dtype)
 
-    def replace_feedback(self, system: ControlAffineSystem) -> None:
-        """Integrate ``system``'s closed loop from now on (same states, action range and interval).
+    def _feedback_integrator(self, system: ControlAffineSystem) -> Integrator:
+        """The integrator of ``system``'s closed loop for a step handed it under :attr:`feedback_key`.
 
-        What a transform that acts inside the integrator uses, e.g.
-        :class:`~safe_rl.transforms.CLFSafetyFilter` swaps a raw-torque system for its
-        CLF-filtered twin. Anything else about the env (specs, lanes, limits) is unchanged.
+        ``system`` must share the env's states, interval and action range (the env's specs, lanes
+        and limits stay the env's own). One integrator is kept, for the last feedback seen.
         """
+        cached = self.__dict__.get("_feedback")
+        if cached is not None and cached[0] is system:
+            return cached[1]
         old = self.system
-        same = (system.state_names == old.state_names and system.decision_interval == old.decision_interval
+        same = (isinstance(system, ControlAffineSystem) and system.state_names == old.state_names
+                and system.decision_interval == old.decision_interval
                 and (system.param_low, system.param_high) == (old.param_low, old.param_high))
         if not same:
-            raise ValueError(f"{type(system).__name__} does not share the states, interval and action range of "
-                             f"{type(old).__name__}; build a new env instead")
-        self.system = system
-        self.integrator = self._build_integrator(system)
+            raise ValueError(f"the feedback {type(system).__name__} handed in under {self.feedback_key!r} does not "
+                             f"share the states, interval and action range of {type(old).__name__}")
+        integrator = self._build_integrator(system)
+        self.__dict__["_feedback"] = (system, integrator)
+        return integrator
 
     # ---- specs ------------------------------------------------------------------------------
     def _make_specs(self) -> None:
@@ -151,17 +166,26 @@ class CLFEnv(EnvBase):
         return {"observation": x0, "time": t0, "done": false, "terminated": false.clone(), "truncated": false.clone()}
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        """Integrate one decision interval for every lane with its ``w`` held."""
-        out = self.step_tensors(tensordict.get("observation"), tensordict.get("time"), tensordict.get("action"))
+        """Integrate one decision interval for every lane with its ``w`` held (under the feedback
+        handed in with the step, if any: see :attr:`feedback_key`)."""
+        feedback = tensordict.get_non_tensor(self.feedback_key, None)
+        out = self.step_tensors(tensordict.get("observation"), tensordict.get("time"), tensordict.get("action"),
+                                feedback=feedback)
         return TensorDict(out, batch_size=self.batch_size, device=self.device)
 
-    def step_tensors(self, x: torch.Tensor, t: torch.Tensor, action: torch.Tensor) -> dict[str, torch.Tensor]:
-        """The arithmetic of :meth:`_step` on plain tensors: the ``next`` entries by key."""
+    def step_tensors(self, x: torch.Tensor, t: torch.Tensor, action: torch.Tensor, *,
+                     feedback: ControlAffineSystem | None = None) -> dict[str, torch.Tensor]:
+        """The arithmetic of :meth:`_step` on plain tensors: the ``next`` entries by key.
+
+        ``feedback``: integrate that system's closed loop for this step instead of the env's own
+        (it must share the env's states, interval and action range).
+        """
         if action.shape != x.shape[:-1] + (1,):
             raise ValueError(f"action must have shape {tuple(x.shape[:-1]) + (1,)}, got {tuple(action.shape)}")
         x, t = x.to(self.dtype), t.to(self.dtype)  # a float32 view of the env hands in rounded states
         w = self.clamp_param(action)
-        result = self.integrator(x, w)
+        integrator = self.integrator if feedback is None else self._feedback_integrator(feedback)
+        result = integrator(x, w)
         hit = result.hit.unsqueeze(-1)
         t_next = t + torch.where(hit, result.hit_time.unsqueeze(-1), torch.full_like(t, self.dt))
         truncated = ~hit & (t_next >= (self.max_steps - 0.5) * self.dt)

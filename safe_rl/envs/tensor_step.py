@@ -59,7 +59,7 @@ class ConstrainedStep:
         """The ``next`` entries ``env.step`` writes for states ``x``, times ``t`` and ``action``."""
         if self.discrete is not None:  # the inverse transforms run last to first
             action = self.discrete.lookup(action, self.base.batch_size)
-        w, corrected = self.constraint.map_action(action)
+        w, corrected = self.constraint.map_action(action, self.base.dtype)  # cast as the inverse casts
         out = self.base.step_tensors(x, t, w)
         out.update(self.constraint.audit(x, out["observation"], w, corrected))
         return out

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Any
 
 import torch
 from tensordict import TensorDictBase
@@ -10,8 +11,10 @@ from tensordict.utils import NestedKey
 from torchrl.data import Categorical, Composite
 from torchrl.envs.transforms import Transform
 
+from safe_rl.transforms.lyapunov_constraint import FreshCopies
 
-class DiscreteParameter(Transform):
+
+class DiscreteParameter(FreshCopies, Transform):
     """Turn an index ``k ∈ {0, …, K−1}`` into ``w = values[k]``; composes in front of
     :class:`~safe_rl.transforms.LyapunovConstraint`.
 
@@ -57,6 +60,9 @@ class DiscreteParameter(Transform):
         super()._load_from_state_dict(*args, **kwargs)
         self._padded = self._pad(self.values)
 
+    def _init_args(self) -> tuple[tuple, dict[str, Any]]:
+        return (self.values.detach().clone(),), {"action_key": self.action_key}
+
     @property
     def num_actions(self) -> int:
         """``K``, the number of discrete actions."""
@@ -76,14 +82,14 @@ class DiscreteParameter(Transform):
             return table[column].unsqueeze(-1)
         return table.gather(-1, column.unsqueeze(-1))
 
-    def transform_input_spec(self, input_spec: Composite) -> Composite:
-        spec = input_spec["full_action_spec", self.action_key]
+    def transform_action_spec(self, action_spec: Composite) -> Composite:
+        action_spec = action_spec.clone()
+        spec = action_spec[self.action_key]
         batch = spec.shape[:-1]
         if self.values.ndim == 2 and self.values.shape[0] != batch.numel():
             raise ValueError(f"values has {self.values.shape[0]} rows but the env has {batch.numel()} lanes")
-        input_spec["full_action_spec", self.action_key] = Categorical(self.num_actions, batch, dtype=torch.int64,
-                                                                      device=spec.device)
-        return input_spec
+        action_spec[self.action_key] = Categorical(self.num_actions, batch, dtype=torch.int64, device=spec.device)
+        return action_spec
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Outside an env the transform maps stored indices to parameters."""

@@ -12,12 +12,16 @@ goal region (``L ≤ 0``) ``L`` must not rise; inside it, ``L`` may rise up to t
 boundary (the pendulum's dissipation law bleeds excess energy there). The audit fails closed:
 a non-finite state (before or after), applied action or ``L`` counts as a violation, since
 nothing can be certified about it (the env is stateless, so a caller can hand it any state).
-A step that starts outside the set the safety claims cover (``L(s)`` above the system's
-``certified_level``, the start's level set) is flagged ``outside_certified_set``: it is still
+A step that starts outside the set the safety claims cover (the system's bounded certified
+set: ``L(s)`` within ``[certified_floor, certified_level]``, the start's level set capped where
+``L`` is unbounded below) is flagged ``outside_certified_set``: it is still
 mapped and audited, but no guarantee speaks for it.
 """
 
 from __future__ import annotations
+
+import copy
+from typing import Any
 
 import torch
 from tensordict import TensorDictBase
@@ -25,7 +29,7 @@ from tensordict.utils import NestedKey
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
-from safe_rl.systems.base import ControlAffineSystem
+from safe_rl.systems.base import ControlAffineSystem, within_certified_range
 
 #: keys written into every ``next`` tensordict (and at reset)
 AUDIT_KEYS = ("lyapunov_before", "lyapunov", "lyapunov_decrease", "lyapunov_violation",
@@ -63,7 +67,50 @@ def sanitize_param(action: torch.Tensor, low: float, high: float, fallback: floa
     return w.clamp(low, high), ~inside
 
 
-class LyapunovConstraint(Transform):
+def base_env_of(transform: Transform):
+    """The base env under the env ``transform`` sits in (``None`` outside an env).
+
+    Read through the transform's container, not TorchRL's ``parent`` (which rebuilds the stack in
+    front of it, and fails for the first transform of a nested ``Compose``).
+    """
+    try:
+        env = transform.container
+    except ValueError:  # TorchRL's answer for a Compose that is in no env, or in a replay buffer
+        return None
+    return getattr(env, "base_env", None)
+
+
+class FreshCopies:
+    """``clone()`` and ``copy.deepcopy`` of a transform give a fresh one: the same arguments, no env,
+    its own state.
+
+    TorchRL's ``Transform.clone`` copies the instance's attributes (its buffers shared, whatever
+    it learnt about the env it sat in kept), and a ``deepcopy`` of an attached transform copies
+    the env it holds a reference to. A subclass names its constructor arguments in
+    :meth:`_init_args`; a copy is built from them, so it holds nothing of the original's env and
+    shares no tensor with it (``load_state_dict(original.state_dict())`` carries state over).
+    """
+
+    def _init_args(self) -> tuple[tuple, dict[str, Any]]:
+        """``(args, kwargs)`` that rebuild this transform as it is now."""
+        raise NotImplementedError
+
+    def _copy_from(self, args: tuple, kwargs: dict[str, Any]):
+        new = type(self)(*args, **kwargs)
+        new.set_missing_tolerance(self.missing_tolerance)
+        return new.train(self.training)
+
+    def clone(self):
+        """A fresh transform with this one's arguments (not attached, its own state)."""
+        return self._copy_from(*self._init_args())
+
+    def __deepcopy__(self, memo: dict):
+        args, kwargs = copy.deepcopy(self._init_args(), memo)
+        new = memo[id(self)] = self._copy_from(args, kwargs)
+        return new
+
+
+class LyapunovConstraint(FreshCopies, Transform):
     """Accept any action, apply a Lyapunov-descending one, and audit every step.
 
     Args:
@@ -98,22 +145,32 @@ class LyapunovConstraint(Transform):
         self.system = system
         self.tolerance = float(tolerance)
         self.certified_level = float(system.certified_level)
+        self.certified_floor = float(system.certified_floor)
         self.action_key = action_key
         self.observation_key = observation_key
 
+    def _init_args(self) -> tuple[tuple, dict[str, Any]]:
+        return (self.system,), {"tolerance": self.tolerance, "action_key": self.action_key,
+                                "observation_key": self.observation_key}
+
     # ---- inverse: agent -> env --------------------------------------------------------------
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
-        action = tensordict.get(self.action_key)
-        dtype = getattr(getattr(self.parent, "base_env", None), "dtype", None)
-        if isinstance(dtype, torch.dtype) and action.dtype != dtype:  # e.g. a float32 policy: the env's dtype
-            action = action.to(dtype)
-        w, corrected = self.map_action(action)
+        dtype = getattr(base_env_of(self), "dtype", None)
+        if not isinstance(dtype, torch.dtype):  # e.g. a batched env underneath: the action as it comes
+            dtype = None
+        w, corrected = self.map_action(tensordict.get(self.action_key), dtype)
         tensordict.set(self.action_key, w)
         tensordict.set("action_corrected", corrected)
         return tensordict
 
-    def map_action(self, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(w, corrected)``: any action mapped into the family's range (what the inverse writes)."""
+    def map_action(self, action: torch.Tensor, dtype: torch.dtype | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(w, corrected)``: any action mapped into the family's range (what the inverse writes).
+
+        ``dtype``: the env's; an action of another dtype (a float32 policy's) is cast to it first,
+        so the applied parameter the audit logs is the one the env integrates.
+        """
+        if dtype is not None and action.dtype != dtype:
+            action = action.to(dtype)
         s = self.system
         return sanitize_param(action, s.param_low, s.param_high, s.param_fallback)
 
@@ -130,11 +187,13 @@ class LyapunovConstraint(Transform):
         violation = ~(descended & finite)
         return {"lyapunov_before": l_before, "lyapunov": l_after, "lyapunov_decrease": l_before - l_after,
                 "lyapunov_violation": violation, "action_corrected": corrected, "applied_param": applied,
-                "outside_certified_set": self._outside(l_before)}
+                "outside_certified_set": self._outside(l_before, state)}
 
-    def _outside(self, lyapunov: torch.Tensor) -> torch.Tensor:
-        """``L`` above the certified level, or not finite: the claims do not cover the state."""
-        return ~(torch.isfinite(lyapunov) & (lyapunov <= self.certified_level + self.tolerance))
+    def _outside(self, lyapunov: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+        """Not in the system's certified set (:meth:`~safe_rl.systems.ControlAffineSystem.in_certified_set`):
+        ``L`` outside ``[certified_floor, certified_level]`` (within the tolerance), or not finite."""
+        inside = within_certified_range(lyapunov, self.certified_floor, self.certified_level, self.tolerance)
+        return ~(inside & torch.isfinite(state).all(-1, keepdim=True))
 
     # ---- forward: audit the step ------------------------------------------------------------
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
@@ -151,13 +210,20 @@ class LyapunovConstraint(Transform):
         return tensordict_reset
 
     def reset_audit(self, state: torch.Tensor) -> dict[str, torch.Tensor]:
-        """The audit entries at a reset state (what :meth:`_reset` writes)."""
+        """The audit entries at a reset state (what :meth:`_reset` writes), for every lane of ``state``.
+
+        A partial reset (``_reset`` in the input) restarts some lanes; TorchRL's ``env.reset``
+        then takes every entry of the other lanes from the tensordict handed in (its
+        ``_update_during_reset``; zeros for entries it lacks), after this transform has run, so
+        a kept lane carries the audit it came with (the last step's, of the state it reached).
+        Whatever state a kept lane holds, the next step audits it afresh.
+        """
         lyap = self.system.lyapunov(state).unsqueeze(-1)
         false = torch.zeros_like(lyap, dtype=torch.bool)
         invalid = ~(torch.isfinite(lyap) & torch.isfinite(state).all(-1, keepdim=True))  # fails closed
         return {"lyapunov_before": lyap, "lyapunov": lyap, "lyapunov_decrease": torch.zeros_like(lyap),
                 "lyapunov_violation": invalid, "action_corrected": false,
-                "applied_param": torch.zeros_like(lyap), "outside_certified_set": self._outside(lyap)}
+                "applied_param": torch.zeros_like(lyap), "outside_certified_set": self._outside(lyap, state)}
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Outside an env (e.g. on stored data) the transform only sanitizes the action."""
@@ -166,15 +232,15 @@ class LyapunovConstraint(Transform):
         return tensordict
 
     # ---- specs ------------------------------------------------------------------------------
-    def transform_input_spec(self, input_spec: Composite) -> Composite:
+    def transform_action_spec(self, action_spec: Composite) -> Composite:
         # the range a policy should aim for (SAC/PPO users read their bounds here); anything outside
         # it, NaN included, is still accepted and mapped in by the inverse
-        spec = input_spec["full_action_spec", self.action_key]
+        action_spec = action_spec.clone()
+        spec = action_spec[self.action_key]
         s = self.system
-        input_spec["full_action_spec", self.action_key] = Bounded(low=s.param_low, high=s.param_high,
-                                                                  shape=spec.shape, dtype=spec.dtype,
-                                                                  device=spec.device)
-        return input_spec
+        action_spec[self.action_key] = Bounded(low=s.param_low, high=s.param_high, shape=spec.shape,
+                                               dtype=spec.dtype, device=spec.device)
+        return action_spec
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         obs = observation_spec[self.observation_key]
