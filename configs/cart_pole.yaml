@@ -1,4 +1,4 @@
-# CACLA on the cart-pole swing-up (issue 4): the agent picks the damping gain w of the
+# CACLA on the cart-pole swing-up: the agent picks the damping gain w of the
 # energy-pumping law F = clip(-(w·v + a)/b), which makes the CLF
 # L = ½k_E·E² + ½k_v·v² + ½k_x·x² fall as L̇ = -w·v² (safe_rl/systems/cart_pole.py). Every w keeps
 # L from rising on the whole start level set (|F| <= 25 N is proved enough there), and with it the

@@ -1,4 +1,4 @@
-# CACLA on the double integrator (issue 4): the agent picks where, inside the interval of
+# CACLA on the double integrator: the agent picks where, inside the interval of
 # torques that make L = xᵀPx fall at rate α (|u| <= 1), the base controller acts: w = 0 is the
 # lowest admissible torque, w = 1 the highest. Every w is safe. Constant w: 2.91 s at best
 # (w = 0.31), 5.68 s at w = 0.5; time-optimal under |u| <= 1 alone: 2.0 s (`safe-rl bound`).

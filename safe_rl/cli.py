@@ -21,13 +21,13 @@ def _output_file(option: str, path: str, overwrite: bool) -> None:
     (a FIFO would block the write); an existing file is replaced only with ``--overwrite``."""
     import os
 
-    from safe_rl.training.config import _not_regular
+    from safe_rl.files import special_file_kind
 
     if not path.strip():
         raise ValueError(f"{option} must name a file, got ''")
     out = Path(path)
     try:
-        kind = _not_regular(os.stat(out).st_mode)
+        kind = special_file_kind(os.stat(out).st_mode)
     except FileNotFoundError:
         kind = None
     except OSError as err:
@@ -171,12 +171,10 @@ def _learner_end_times(path: Path):
     """The ``(runs, trials)`` end-times of a records file for ``bound --records`` (only that field
     is read: a file of ``safe-rl train``, or one holding just ``end_time``); ``ValueError`` naming
     the file for anything else, including a special file and an archive that unpacks too large."""
-    import zipfile
-
     import numpy as np
 
-    from safe_rl.training.config import open_regular_file
-    from safe_rl.training.records import MAX_RECORDS_BYTES
+    from safe_rl.files import open_regular_file
+    from safe_rl.training.records import read_npz_arrays
 
     if not path.exists():
         raise ValueError(f"--records: no such file {path}")
@@ -186,17 +184,10 @@ def _learner_end_times(path: Path):
         raise ValueError(f"--records: {err}") from None
     with fh:
         try:
-            data = np.load(fh, allow_pickle=False)
-            if not isinstance(data, np.lib.npyio.NpzFile):
-                raise ValueError("a single array, not an npz archive of fields")
-            with data:
-                unpacked = sum(info.file_size for info in data.zip.infolist())
-                if unpacked > MAX_RECORDS_BYTES:  # checked before unpacking: a small file may unpack to gigabytes
-                    raise ValueError(f"unpacks to {unpacked:,} bytes, more than the {MAX_RECORDS_BYTES:,} allowed")
-                end = np.asarray(data["end_time"], dtype=np.float64)
+            end = np.asarray(read_npz_arrays(fh, ["end_time"])["end_time"], dtype=np.float64)
             if end.ndim != 2 or end.shape[1] < 1:
                 raise ValueError(f"end_time has shape {end.shape}, expected (runs, trials)")
-        except (OSError, KeyError, ValueError, TypeError, EOFError, zipfile.BadZipFile) as err:
+        except (OSError, ValueError, TypeError) as err:
             raise ValueError(f"--records: {path} is not a records file of safe-rl train ({err})") from None
     return end
 
@@ -245,7 +236,7 @@ def _bound(args: argparse.Namespace) -> int:
 
 def _plot(args: argparse.Namespace) -> int:
     from safe_rl.reproduction.report import plot_learning_curve
-    from safe_rl.training.config import open_regular_file
+    from safe_rl.files import open_regular_file
     from safe_rl.training.records import TrialRecords
 
     refs = []

@@ -308,6 +308,7 @@ def test_special_files_are_refused_before_reading(tmp_path, capsys, special_file
 
 def test_a_fifo_swapped_in_after_the_check_cannot_block(tmp_path, monkeypatch):
     """The check is repeated on the opened descriptor (opened without blocking)."""
+    from safe_rl import files
     from safe_rl.training import config
 
     regular = tmp_path / "regular.yaml"
@@ -315,7 +316,7 @@ def test_a_fifo_swapped_in_after_the_check_cannot_block(tmp_path, monkeypatch):
     fifo = tmp_path / "fifo.yaml"
     os.mkfifo(fifo)
     real_stat = os.stat
-    monkeypatch.setattr(config.os, "stat", lambda p, *a, **k: real_stat(regular if str(p) == str(fifo) else p))
+    monkeypatch.setattr(files.os, "stat", lambda p, *a, **k: real_stat(regular if str(p) == str(fifo) else p))
     with _at_most(20), pytest.raises(config.ConfigError, match="a FIFO, not a regular file"):
         config.load_experiment(fifo)
 

@@ -15,7 +15,8 @@ from pathlib import Path
 
 import pytest
 
-from safe_rl.integration import native
+from safe_rl.integration import native_cache as native
+from safe_rl.integration.native import kernel_source
 from safe_rl.systems import Pendulum
 
 pytestmark = pytest.mark.skipif(shutil.which("cc") is None, reason="needs a C compiler")
@@ -43,7 +44,7 @@ def cache(monkeypatch, tmp_path):
 
 
 def _source() -> str:
-    return native.kernel_source(Pendulum().native_system())
+    return kernel_source(Pendulum().native_system())
 
 
 def _fresh_build():

@@ -14,8 +14,8 @@ import safe_rl
 from safe_rl import result_cache
 from safe_rl.integration.integrator import IntegratorConfig
 from safe_rl.result_cache import ResultCache, computation_key, describe
-from safe_rl.systems.base import ControlAffineSystem
 from safe_rl.systems import Pendulum as BuiltinPendulum
+from test_custom_system import Cart1D
 
 MODULES = ["safe_rl.price_of_safety"]
 PACKAGE = Path(safe_rl.__file__).parent
@@ -28,11 +28,8 @@ class Pendulum(BuiltinPendulum):
         return -super().controller(x, w)
 
 
-class Unparameterised(ControlAffineSystem):
+class Unparameterised(Cart1D):
     """A system with no ``.params``: its constructor argument lives in a plain attribute."""
-
-    state_names = ("x",)
-    periods = (None,)
 
     def __init__(self, gain: float = 1.0, helper=None) -> None:
         self.gain = gain
@@ -40,31 +37,8 @@ class Unparameterised(ControlAffineSystem):
         if helper is not None:
             self.helper = helper
 
-    def f(self, x):
-        return torch.zeros_like(x)
-
-    def g(self, x):
-        return torch.ones_like(x).unsqueeze(-1)
-
-    control_low = property(lambda self: torch.tensor([-1.0], dtype=torch.float64))
-    control_high = property(lambda self: torch.tensor([1.0], dtype=torch.float64))
-    param_low = property(lambda self: 0.1)
-    param_high = property(lambda self: 4.0)
-
-    def lyapunov(self, x):
-        return 0.5 * x[..., 0] ** 2
-
-    def lyapunov_grad(self, x):
-        return x.clone()
-
-    def goal_event(self, x):
-        return x[..., 0] ** 2 - 0.05**2
-
     def controller(self, x, w):
         return (-self.gain * w * x).clamp(-1.0, 1.0)
-
-    def start_state(self, batch, *, dtype=torch.float64, device="cpu"):
-        return torch.full((batch, 1), 1.5, dtype=dtype, device=device)
 
 
 def _computed_again(tmp_path, first: dict | None, second: dict | None) -> bool:

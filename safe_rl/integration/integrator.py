@@ -18,10 +18,10 @@ log = logging.getLogger(__name__)
 
 Method = Literal["dopri5", "rk4"]
 
-#: inductor splits a graph into kernels of at most 64 nodes by default; a 10-substep RK4 chunk
-#: then became 6 kernels with 56 buffers allocated per call, and with this limit 2 kernels and
-#: 15 buffers: 162 instead of 233 µs a call (20 lanes), the same numbers bitwise (pointwise
-#: fusion does not reorder arithmetic)
+#: inductor splits a graph into kernels of at most 64 nodes by default, which cuts an RK4 chunk
+#: into several kernels with a buffer allocated per call for each value between them; a larger
+#: limit fuses a chunk into a couple of kernels with few buffers, faster per call and the same
+#: numbers bitwise (pointwise fusion does not reorder arithmetic)
 COMPILE_OPTIONS = {"max_fusion_size": 4096}
 
 

@@ -122,6 +122,7 @@ def _short_ray_temp_dir() -> str | None:
     one; one line naming the variable if ``/tmp`` cannot hold either. (Ray opens the folder's
     permissions to every user, as it does for ``/tmp/ray``.)
     """
+    import contextlib
     import stat
     import tempfile
 
@@ -131,10 +132,8 @@ def _short_ray_temp_dir() -> str | None:
     variable = "RAY_TMPDIR" if os.environ.get("RAY_TMPDIR") else "TMPDIR"
     folder = f"/tmp/safe_rl-ray-{os.getuid()}"
     try:
-        try:
+        with contextlib.suppress(FileExistsError):
             os.mkdir(folder, 0o700)
-        except FileExistsError:
-            pass
         info = os.lstat(folder)  # not a link, not someone else's
         if not (stat.S_ISDIR(info.st_mode) and info.st_uid == os.getuid()):
             folder = tempfile.mkdtemp(prefix="safe_rl-ray-", dir="/tmp")

@@ -18,9 +18,8 @@ from typing import Iterator
 from safe_rl.training.config import ExperimentConfig
 from safe_rl.training.lane_groups import group_configs, lane_key
 
-#: the cost of one more lane in a step, relative to the step's fixed cost: one process, one
-#: thread, the compiled step, SARSA 2 at 20 / 40 / 60 lanes: about 480 / 770 / 1060 µs per
-#: step, ≈ 190 µs + 14.5 µs per lane (REPRODUCTION.md, "Cost")
+#: the cost of one more lane in a step, relative to the step's fixed cost: the slope over the
+#: intercept of the compiled step's time against its lane count (one process, one thread)
 LANE_COST = 0.076
 
 

@@ -23,11 +23,11 @@ import logging
 import os
 from pathlib import Path
 
+from safe_rl.files import read_regular_file
 from safe_rl.reproduction.engine import MemberResult, connect
 from safe_rl.reproduction.runner import experiment_paths, train_planned, write_records
 from safe_rl.sweeps.report import paper_fit, point_row, write_effects, write_paper_fit, write_summary
 from safe_rl.sweeps.spec import Sweep, SweepPoint, load_sweep
-from safe_rl.training.config import read_regular_file
 
 log = logging.getLogger(__name__)
 

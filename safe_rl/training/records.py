@@ -162,22 +162,7 @@ class TrialRecords:
         Raises ``ValueError`` naming the problem for anything else: not an npz archive, a field
         missing or of the wrong kind or shape, or more than :data:`MAX_RECORDS_BYTES` unpacked.
         """
-        import zipfile
-
-        try:
-            data = np.load(path, allow_pickle=False)
-            if not isinstance(data, np.lib.npyio.NpzFile):
-                raise ValueError("a single array, not an npz archive of fields")
-            with data:
-                unpacked = sum(info.file_size for info in data.zip.infolist())
-                if unpacked > MAX_RECORDS_BYTES:
-                    raise ValueError(f"unpacks to {unpacked:,} bytes, more than the {MAX_RECORDS_BYTES:,} allowed")
-                missing = [f.name for f in fields(cls) if f.name not in data.files]
-                if missing:
-                    raise ValueError(f"missing {missing}")
-                arrays = {f.name: data[f.name] for f in fields(cls)}
-        except (zipfile.BadZipFile, EOFError) as err:
-            raise ValueError(f"not an npz archive ({err})") from None
+        arrays = read_npz_arrays(path, [f.name for f in fields(cls)])
         _check_schema(arrays)
         return cls(**{k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in arrays.items()})
 
@@ -193,6 +178,31 @@ class TrialRecords:
             "truncated_all": int(self.truncated.sum()), "violations": int(self.violations.sum()),
             "corrections": int(self.corrections.sum()), "steps": int(self.steps.sum()),
         }
+
+
+def read_npz_arrays(source, names: list[str]) -> dict[str, np.ndarray]:
+    """The arrays ``names`` of the npz archive ``source`` (a path or an open binary file), no pickles.
+
+    The archive's unpacked size is checked against :data:`MAX_RECORDS_BYTES` before any array is
+    read (a small file may unpack to gigabytes). Raises ``ValueError`` naming the problem: not an
+    npz archive, a name missing, too large unpacked.
+    """
+    import zipfile
+
+    try:
+        data = np.load(source, allow_pickle=False)
+        if not isinstance(data, np.lib.npyio.NpzFile):
+            raise ValueError("a single array, not an npz archive of fields")
+        with data:
+            unpacked = sum(info.file_size for info in data.zip.infolist())
+            if unpacked > MAX_RECORDS_BYTES:
+                raise ValueError(f"unpacks to {unpacked:,} bytes, more than the {MAX_RECORDS_BYTES:,} allowed")
+            missing = [name for name in names if name not in data.files]
+            if missing:
+                raise ValueError(f"missing {missing}")
+            return {name: data[name] for name in names}
+    except (zipfile.BadZipFile, EOFError) as err:
+        raise ValueError(f"not an npz archive ({err})") from None
 
 
 def _check_schema(arrays: dict[str, np.ndarray]) -> None:

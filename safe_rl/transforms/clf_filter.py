@@ -40,7 +40,8 @@ from torchrl.envs.transforms import Transform
 
 from safe_rl.systems.base import ControlAffineSystem
 from safe_rl.systems.torque_filter import CLFFilteredTorque, RawTorque
-from safe_rl.transforms.lyapunov_constraint import FreshCopies, base_env_of, sanitize_param
+from safe_rl.transforms.attachment import FreshCopies, base_env_of
+from safe_rl.transforms.lyapunov_constraint import sanitize_param
 
 #: keys written into every ``next`` tensordict (and at reset)
 FILTER_KEYS = ("filter_nominal", "filter_applied", "filter_intervened", "filter_size", "filter_infeasible")

@@ -11,7 +11,7 @@ from tensordict.utils import NestedKey
 from torchrl.data import Categorical, Composite
 from torchrl.envs.transforms import Transform
 
-from safe_rl.transforms.lyapunov_constraint import FreshCopies
+from safe_rl.transforms.attachment import FreshCopies
 
 
 class DiscreteParameter(FreshCopies, Transform):

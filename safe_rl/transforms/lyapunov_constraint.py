@@ -20,7 +20,6 @@ mapped and audited, but no guarantee speaks for it.
 
 from __future__ import annotations
 
-import copy
 from typing import Any
 
 import torch
@@ -30,6 +29,7 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
 from safe_rl.systems.base import ControlAffineSystem, within_certified_range
+from safe_rl.transforms.attachment import FreshCopies, base_env_of
 
 #: keys written into every ``next`` tensordict (and at reset)
 AUDIT_KEYS = ("lyapunov_before", "lyapunov", "lyapunov_decrease", "lyapunov_violation",
@@ -65,49 +65,6 @@ def sanitize_param(action: torch.Tensor, low: float, high: float, fallback: floa
     inside = (action >= low) & (action <= high)  # False for NaN
     w = torch.where(torch.isnan(action), torch.full_like(action, fallback), action)
     return w.clamp(low, high), ~inside
-
-
-def base_env_of(transform: Transform):
-    """The base env under the env ``transform`` sits in (``None`` outside an env).
-
-    Read through the transform's container, not TorchRL's ``parent`` (which rebuilds the stack in
-    front of it, and fails for the first transform of a nested ``Compose``).
-    """
-    try:
-        env = transform.container
-    except ValueError:  # TorchRL's answer for a Compose that is in no env, or in a replay buffer
-        return None
-    return getattr(env, "base_env", None)
-
-
-class FreshCopies:
-    """``clone()`` and ``copy.deepcopy`` of a transform give a fresh one: the same arguments, no env,
-    its own state.
-
-    TorchRL's ``Transform.clone`` copies the instance's attributes (its buffers shared, whatever
-    it learnt about the env it sat in kept), and a ``deepcopy`` of an attached transform copies
-    the env it holds a reference to. A subclass names its constructor arguments in
-    :meth:`_init_args`; a copy is built from them, so it holds nothing of the original's env and
-    shares no tensor with it (``load_state_dict(original.state_dict())`` carries state over).
-    """
-
-    def _init_args(self) -> tuple[tuple, dict[str, Any]]:
-        """``(args, kwargs)`` that rebuild this transform as it is now."""
-        raise NotImplementedError
-
-    def _copy_from(self, args: tuple, kwargs: dict[str, Any]):
-        new = type(self)(*args, **kwargs)
-        new.set_missing_tolerance(self.missing_tolerance)
-        return new.train(self.training)
-
-    def clone(self):
-        """A fresh transform with this one's arguments (not attached, its own state)."""
-        return self._copy_from(*self._init_args())
-
-    def __deepcopy__(self, memo: dict):
-        args, kwargs = copy.deepcopy(self._init_args(), memo)
-        new = memo[id(self)] = self._copy_from(args, kwargs)
-        return new
 
 
 class LyapunovConstraint(FreshCopies, Transform):

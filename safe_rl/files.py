@@ -1,0 +1,79 @@
+"""Files from elsewhere read as data: regular files only, of bounded size, never blocking.
+
+Configs, sweep files, records and sweep manifests come from the user or from other runs. A
+directory, FIFO, socket or device is refused before anything is read (``/dev/zero`` never ends, a
+FIFO blocks until someone writes), and the number of bytes read is bounded whatever size the file
+reports. Importable without torch (the CLI checks its inputs before any work).
+"""
+
+from __future__ import annotations
+
+import os
+import stat
+from pathlib import Path
+from typing import BinaryIO
+
+
+_FILE_KINDS = ((stat.S_ISDIR, "a directory"), (stat.S_ISFIFO, "a FIFO"), (stat.S_ISSOCK, "a socket"),
+               (stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device"))
+
+
+def special_file_kind(mode: int) -> str | None:
+    """What a non-regular file is (``None`` for a regular file)."""
+    if stat.S_ISREG(mode):
+        return None
+    return next((kind for test, kind in _FILE_KINDS if test(mode)), "not a regular file")
+
+
+def open_regular_file(path: str | Path) -> BinaryIO:
+    """``path`` opened for reading in binary, if it is a regular file; ``ValueError`` otherwise.
+
+    Directories, FIFOs, sockets and devices are refused before anything is read (``/dev/zero``
+    never ends, a FIFO blocks until someone writes). The file is opened with ``O_NONBLOCK``
+    and checked again by its descriptor, so a FIFO swapped in after the first check cannot
+    block either. The message names the file and what is wrong.
+
+    Examples:
+        >>> open_regular_file("/dev/zero")
+        Traceback (most recent call last):
+        ...
+        ValueError: /dev/zero: a character device, not a regular file
+    """
+    try:
+        kind = special_file_kind(os.stat(path).st_mode)
+        if kind is None:
+            fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0))
+            try:  # what was opened, not what was looked at
+                kind = special_file_kind(os.fstat(fd).st_mode)
+                if kind is None:
+                    return os.fdopen(fd, "rb")
+            except BaseException:
+                os.close(fd)
+                raise
+            os.close(fd)
+    except OSError as err:
+        raise ValueError(f"{path}: cannot read ({err.strerror or err})") from None
+    raise ValueError(f"{path}: {kind}, not a regular file")
+
+
+def read_regular_file(path: str | Path, max_bytes: int) -> bytes:
+    r"""The bytes of the regular file ``path`` (:func:`open_regular_file`), at most ``max_bytes``.
+
+    A longer file is refused after reading ``max_bytes + 1`` bytes, whatever size it reports.
+
+    Examples:
+        >>> import tempfile
+        >>> with tempfile.NamedTemporaryFile(suffix=".yaml") as fh:
+        ...     _ = fh.write(b"runs: 3\n")
+        ...     fh.flush()
+        ...     read_regular_file(fh.name, 100)
+        b'runs: 3\n'
+    """
+    with open_regular_file(path) as fh:
+        try:
+            data = fh.read(max_bytes + 1)
+        except OSError as err:
+            raise ValueError(f"{path}: cannot read ({err.strerror or err})") from None
+    if len(data) > max_bytes:
+        raise ValueError(f"{path}: larger than {max_bytes:,} bytes")
+    return data
