@@ -22,7 +22,7 @@ import torch
 
 import safe_rl
 from safe_rl.integration import Integrator
-from safe_rl.integration.dopri5 import MAX_ATTEMPTS, MIN_FACTOR, MIN_STEP, integrate_dopri5
+from safe_rl.integration.dopri5 import MAX_ATTEMPTS, MIN_FACTOR, MIN_STEP, PACE_START, behind_pace, integrate_dopri5
 from safe_rl.integration.integrator import IntegratorConfig
 from safe_rl.integration.native import NativeDopri5
 from safe_rl.systems import CartPole, DoubleIntegrator, Pendulum
@@ -145,9 +145,52 @@ def test_a_lane_that_spends_its_attempts_ends_nan_in_torch_and_native_alike():
     torch_fn, native = _pendulum_dopri5(p, max_attempts=full.attempts - 1)  # the slowest lane runs out
     a, b = torch_fn(x, w), native(x, w)
     ended = torch.isnan(a.x).any(-1)
-    assert 1 <= int(ended.sum()) < 3 and torch.equal(torch.isnan(b.x).any(-1), ended)
+    # the slowest lane runs out (a lane that needs nearly all of a small budget also falls behind pace)
+    assert bool(ended.any()) and torch.equal(torch.isnan(b.x).any(-1), ended)
     assert torch.equal(a.x[~ended], full.x[~ended])  # the others exactly as with the whole budget
     assert torch.allclose(a.x[~ended], b.x[~ended], atol=1e-12, rtol=0)
+
+
+def test_the_pace_rule_spares_a_lane_that_advances_and_ends_one_that_crawls():
+    t = torch.tensor([[0.0], [0.05], [0.2], [0.249]], dtype=F64)
+    start = MAX_ATTEMPTS // PACE_START
+    spent = torch.tensor([[start], [start + 1], [start * 9], [MAX_ATTEMPTS]])
+    # at a tenth of the budget nothing is behind yet; past it a lane needs its share of the interval
+    assert behind_pace(t, spent, 0.25, MAX_ATTEMPTS).squeeze(-1).tolist() == [False, False, True, True]
+    assert not bool(behind_pace(torch.full((1, 1), 0.25, dtype=F64), torch.tensor([[MAX_ATTEMPTS]]), 0.25,
+                                MAX_ATTEMPTS))
+
+
+@pytest.mark.parametrize("magnitude", [1e3, 1e6, 1e10])
+def test_a_crawling_lane_ends_after_a_tenth_of_the_budget(magnitude):
+    """A cart-pole pole spinning at ω = ±magnitude admits only minute steps: it used to spend every
+    attempt (seconds of a step); a lane beside it is integrated as alone."""
+    cp = CartPole()
+    start = cp.start_state(1, dtype=F64, device="cpu")
+    x = start.repeat(3, 1)
+    x[0, 3], x[1, 3] = magnitude, -magnitude
+    w = cp.prepare_param(torch.full((3, 1), cp.param_high, dtype=F64))
+    out = integrate_dopri5(cp.closed_loop_prepared, x, w, cp.decision_interval, event=cp.goal_event)
+    alone = integrate_dopri5(cp.closed_loop_prepared, x[2:], w[2:], cp.decision_interval, event=cp.goal_event)
+    assert bool(torch.isnan(out.x[:2]).all()) and torch.allclose(out.x[2:], alone.x, atol=1e-13, rtol=0)
+    assert out.attempts <= MAX_ATTEMPTS // PACE_START + 1
+
+
+@pytest.mark.parametrize(("tolerance", "ends"), [(1e-20, False), (1e-25, True)])
+def test_pace_in_torch_and_native_alike(tolerance, ends):
+    """Tolerances this tight make the pendulum's steps minute: at 1e-20 the lanes need most of the
+    budget but keep pace and finish; at 1e-25 they crawl and end after a tenth of it."""
+    p = Pendulum()
+    x = torch.tensor([[0.5, 0.1], [-2.0, 2.9]], dtype=F64)
+    w = p.prepare_param(torch.full((2, 1), 0.225, dtype=F64))
+    a, b = (fn(x, w) for fn in _pendulum_dopri5(p, rtol=tolerance, atol=tolerance))
+    assert abs(a.attempts - b.attempts) <= 2  # over hundreds of steps a rounding may move one
+    if ends:
+        assert bool(torch.isnan(a.x).all()) and bool(torch.isnan(b.x).all())
+        assert a.attempts == MAX_ATTEMPTS // PACE_START + 1
+    else:
+        assert MAX_ATTEMPTS // 2 < a.attempts < MAX_ATTEMPTS  # far past the pace check's start
+        assert torch.allclose(a.x, b.x, atol=1e-12, rtol=0) and bool(torch.isfinite(a.x).all())
 
 
 def test_a_hopeless_lane_changes_nothing_for_the_others():

@@ -463,3 +463,40 @@ def test_constrained_step_casts_a_float32_action_as_the_inverse_does():
     for key, value in ours.items():
         assert value.dtype == theirs[key].dtype and torch.equal(value.nan_to_num(-7), theirs[key].nan_to_num(-7)), key
     assert ours["applied_param"].dtype == torch.float64
+
+
+@pytest.mark.parametrize("system", SYSTEMS)
+@pytest.mark.parametrize("mode", ["parameter", "discrete", "filtered torque"])
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_a_partial_reset_audits_every_lane_it_returns(system, mode, dtype):
+    """A kept lane the caller broke (NaN, a far state) is flagged by the reset itself; a lane the env
+    stepped comes back exactly as handed in; the restarted lane carries the start's audit."""
+    kwargs = {"parameter": {}, "discrete": {"discrete_values": [0.0, 1.0]},
+              "filtered torque": {"action": "torque", "safety_filter": 0.0}}[mode]
+    if mode == "discrete":
+        probe = make_system(system)
+        kwargs["discrete_values"] = [probe.param_low, probe.param_high]
+    env = safe_rl.make_env(system, num_envs=4, integrator=FAST, dtype=dtype, **kwargs)
+    inner = env.base_env.system
+    td = env.reset()
+    td["action"] = env.action_spec.rand()
+    td = env.step(td)["next"].exclude("reward", "done", "terminated", "truncated")
+    stepped = td.clone()
+    obs = td["observation"].clone()
+    obs[0, 0] = math.nan
+    obs[1] = 1e60 if dtype == torch.float64 else 1e30  # finite, far outside every certified set
+    td["observation"] = obs
+    out = env.reset(td.set("_reset", torch.tensor([[False], [False], [True], [False]])))
+    kept_flags = stepped["lyapunov_violation"].squeeze(-1).tolist()  # never cleared
+    assert out["lyapunov_violation"].squeeze(-1).tolist() == [True, kept_flags[1], False, kept_flags[3]]
+    assert out["outside_certified_set"][:2].squeeze(-1).tolist() == [True, True]
+    start = inner.start_state(1, dtype=torch.float64, device="cpu")
+    assert torch.equal(out["lyapunov"][2].double(), inner.lyapunov(start).to(dtype).double())
+    assert torch.equal(out["lyapunov"][1].double(), inner.lyapunov(obs[1:2].double()).to(dtype).double())
+    # the lane the env stepped itself: its state and flags as handed in, the L of the state it holds,
+    # and flagged outside if the step left the set (the step's own flag is about where it started)
+    held = stepped["observation"][3:4].double()
+    assert torch.equal(out["observation"][3], stepped["observation"][3])
+    assert torch.equal(out["lyapunov"][3:4].double(), inner.lyapunov(held).unsqueeze(-1).to(dtype).double())
+    left = not bool(inner.in_certified_set(held, env.transform[0].tolerance).all())
+    assert out["outside_certified_set"][3].item() == (stepped["outside_certified_set"][3].item() or left)

@@ -6,9 +6,10 @@ from collections.abc import Sequence
 from typing import Any, Literal
 
 import torch
-from torchrl.envs import Compose, DoubleToFloat, TransformedEnv
+from torchrl.envs import Compose, DoubleToFloat
 
 from safe_rl.envs.clf_env import CLFEnv
+from safe_rl.envs.constrained_env import ConstrainedEnv
 from safe_rl.integration.integrator import IntegratorConfig
 from safe_rl.systems.base import ControlAffineSystem
 from safe_rl.systems.registry import make_system
@@ -21,8 +22,10 @@ def make_env(system: str | ControlAffineSystem = "pendulum", num_envs: int = 1, 
              discrete_values: Sequence[float] | torch.Tensor | None = None, tolerance: float = 5e-5,
              max_steps: int | None = None, action: Literal["parameter", "torque"] = "parameter",
              safety_filter: float | None = None, dtype: torch.dtype = torch.float64,
-             **system_kwargs: Any) -> TransformedEnv:
-    """Build the CLF-constrained env: ``CLFEnv`` + ``LyapunovConstraint`` (+ ``DiscreteParameter``).
+             **system_kwargs: Any) -> ConstrainedEnv:
+    """Build the CLF-constrained env: ``CLFEnv`` + ``LyapunovConstraint`` (+ ``DiscreteParameter``),
+    as a :class:`~safe_rl.envs.ConstrainedEnv` (a ``TransformedEnv`` whose partial reset audits
+    every lane it returns).
 
     With ``action="torque"`` the agent sends the torque itself instead of the base controller's
     parameter (any TorchRL policy: DDPG, SAC, PPO, …): unprotected, only clipped to the bounds,
@@ -76,4 +79,4 @@ def make_env(system: str | ControlAffineSystem = "pendulum", num_envs: int = 1, 
         transforms.append(DiscreteParameter(discrete_values))
     if dtype == torch.float32:
         transforms.append(DoubleToFloat())
-    return TransformedEnv(base, Compose(*transforms))
+    return ConstrainedEnv(base, Compose(*transforms))

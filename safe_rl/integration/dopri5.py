@@ -34,6 +34,20 @@ MIN_STEP = 1e-12
 #: step attempts one lane may spend on one interval before it ends non-finite: ten times what the
 #: stiffest intervals of the shipped systems need (``tests/test_certified_set.py`` holds them to it)
 MAX_ATTEMPTS = 1_000
+#: past a tenth of its budget a lane must keep pace: after ``n`` attempts it must have covered at
+#: least ``n / max_attempts`` of the interval (:func:`behind_pace`), so a lane that crawls (a
+#: state far outside every certified set, whose error allows only minute steps) ends after about
+#: a tenth of the budget instead of all of it, while a lane that needs many attempts but advances
+#: runs to the full budget
+PACE_START = 10
+
+
+def behind_pace(t, spent, duration: float, max_attempts: int):
+    """Lanes past a tenth of ``max_attempts`` that have covered less of the interval than their share
+    of the budget: ``spent·PACE_START > max_attempts`` and ``t·max_attempts < duration·spent``
+    (``t``: time reached, ``spent``: attempts, both ``(N, 1)``; the C kernel writes the same test)."""
+    spent = spent.to(t.dtype)
+    return (spent * PACE_START > max_attempts) & (t * max_attempts < duration * spent)
 
 
 def dopri5_attempt(rhs: Rhs, event: Callable | None, rtol: float, atol: float, x, k1, w, h, g0):
@@ -75,8 +89,9 @@ def integrate_dopri5(rhs: Rhs, x0: torch.Tensor, w: torch.Tensor, duration: floa
         max_attempts: step attempts a lane may spend on the interval. A lane that cannot proceed
             ends NaN (the audit fails closed on it), lane by lane, never as a batch-wide error: one
             whose state or derivative is not finite at once; one whose next step would be no
-            larger than :data:`MIN_STEP` (the error cannot be met, or the lane crawls: a state far
-            outside every certified set); one that spends ``max_attempts``. The interval's cost is bounded whatever the state.
+            larger than :data:`MIN_STEP` (the error cannot be met); one that falls behind pace
+            (:func:`behind_pace`: it crawls, as a state far outside every certified set does) or
+            spends ``max_attempts``. The interval's cost is bounded whatever the state.
         attempt_fn: optional compiled ``functools.partial(dopri5_attempt, rhs, event, rtol, atol)``.
     """
     t = torch.zeros(x0.shape[0], 1, dtype=x0.dtype, device=x0.device)
@@ -117,8 +132,8 @@ def integrate_dopri5(rhs: Rhs, x0: torch.Tensor, w: torch.Tensor, duration: floa
         h = torch.where(active, h_try * factor, h)
         active = active & ~hit & (t < duration * (1 - 1e-12))
         # cannot proceed: the controller asks for a step no larger than the smallest one, or the
-        # lane has spent its attempts
-        stuck = active & ((h <= MIN_STEP) | (spent >= max_attempts))
+        # lane falls behind pace (which includes having spent its attempts)
+        stuck = active & ((h <= MIN_STEP) | behind_pace(t, spent, duration, max_attempts))
         if bool(stuck.any()):  # lanes that cannot proceed end NaN; the others go on
             x = torch.where(stuck, torch.full_like(x, float("nan")), x)
             active = active & ~stuck

@@ -23,6 +23,7 @@ from pathlib import Path
 
 import torch
 
+from safe_rl.integration import dopri5
 from safe_rl.integration.dopri5 import MAX_ATTEMPTS
 from safe_rl.integration.events import IntervalResult
 from safe_rl.integration.native_cache import NativeUnavailable, build  # noqa: F401  (NativeUnavailable: public here)
@@ -60,9 +61,17 @@ def _declare(dll: ctypes.CDLL) -> ctypes.CDLL:
     return dll
 
 
+def controller_defines() -> str:
+    """The step controller's constants of :mod:`~safe_rl.integration.dopri5` as C ``#define`` lines
+    (``repr`` of a float reads back as the same double in C), so the kernel has no copy of them."""
+    values = {"DP_SAFETY": dopri5.SAFETY, "DP_MIN_FACTOR": dopri5.MIN_FACTOR, "DP_MAX_FACTOR": dopri5.MAX_FACTOR,
+              "DP_MIN_STEP": dopri5.MIN_STEP, "DP_PACE_START": float(dopri5.PACE_START)}
+    return "\n".join(f"#define {name} {float(value)!r}" for name, value in values.items())
+
+
 def kernel_source(system: NativeSystem) -> str:
     """What :func:`kernels` compiles: the system's C closed loop and both interval kernels."""
-    return "\n".join((system.source, KERNEL_SOURCE.read_text(), DOPRI5_SOURCE.read_text()))
+    return "\n".join((system.source, KERNEL_SOURCE.read_text(), controller_defines(), DOPRI5_SOURCE.read_text()))
 
 
 def kernels(system: NativeSystem) -> ctypes.CDLL:

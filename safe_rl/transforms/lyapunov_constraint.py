@@ -171,9 +171,10 @@ class LyapunovConstraint(FreshCopies, Transform):
 
         A partial reset (``_reset`` in the input) restarts some lanes; TorchRL's ``env.reset``
         then takes every entry of the other lanes from the tensordict handed in (its
-        ``_update_during_reset``; zeros for entries it lacks), after this transform has run, so
-        a kept lane carries the audit it came with (the last step's, of the state it reached).
-        Whatever state a kept lane holds, the next step audits it afresh.
+        ``_update_during_reset``; zeros for entries it lacks), after this transform has run.
+        :class:`~safe_rl.envs.ConstrainedEnv` (what ``make_env`` builds) then audits those lanes
+        too (:meth:`audit_kept`); in a plain ``TransformedEnv`` a kept lane carries the audit it
+        came with. Whatever state a kept lane holds, the next step audits it afresh.
         """
         lyap = self.system.lyapunov(state).unsqueeze(-1)
         false = torch.zeros_like(lyap, dtype=torch.bool)
@@ -181,6 +182,21 @@ class LyapunovConstraint(FreshCopies, Transform):
         return {"lyapunov_before": lyap, "lyapunov": lyap, "lyapunov_decrease": torch.zeros_like(lyap),
                 "lyapunov_violation": invalid, "action_corrected": false,
                 "applied_param": torch.zeros_like(lyap), "outside_certified_set": self._outside(lyap, state)}
+
+    def audit_kept(self, tensordict: TensorDictBase, kept: torch.Tensor) -> dict[str, torch.Tensor]:
+        """The audit entries of a partial reset's result once the lanes it keeps (``kept``, ``(N, 1)``)
+        are audited at the state each holds: ``lyapunov`` becomes that state's ``L``;
+        ``lyapunov_violation`` and ``outside_certified_set`` are raised where the state is not
+        finite or not certified, never cleared. The restarted lanes are left as they are."""
+        state = tensordict.get(self.observation_key)
+        dtype = getattr(base_env_of(self), "dtype", None)
+        fresh = self.reset_audit(state.to(dtype) if isinstance(dtype, torch.dtype) else state)
+        out = {}
+        for key in ("lyapunov", "lyapunov_violation", "outside_certified_set"):
+            old = tensordict.get(key)
+            new = fresh[key].to(old.dtype)
+            out[key] = torch.where(kept, new if key == "lyapunov" else old | new, old)
+        return out
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Outside an env (e.g. on stored data) the transform only sanitizes the action."""

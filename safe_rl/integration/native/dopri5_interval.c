@@ -2,8 +2,8 @@
  * at a time: the accelerator of safe_rl/integration/dopri5.py (integrate_dopri5 with h0 = None).
  *
  * Lane for lane the same arithmetic as the batched torch version: the same tableau and sums in
- * the same order, the scaled RMS error, the controller (safety 0.9, factor in [0.2, 5], error
- * floored at 1e-10), the step clipped to the interval's end and floored at 1e-12, the entry test
+ * the same order, the scaled RMS error, the controller (dopri5.py's safety and factor range, error
+ * floored at 1e-10), the step clipped to the interval's end and floored at MIN_STEP, the entry test
  * of events.detect_entry on each accepted step and the entry located by first_crossing (shared
  * with rk4_interval.c, which is compiled above this file). The tests hold it to the torch
  * version to rounding.
@@ -13,10 +13,8 @@
 #include <math.h>
 #include <stdint.h>
 
-#define DP_SAFETY 0.9
-#define DP_MIN_FACTOR 0.2
-#define DP_MIN_STEP 1e-12
-#define DP_MAX_FACTOR 5.0
+/* DP_SAFETY, DP_MIN_FACTOR, DP_MAX_FACTOR, DP_MIN_STEP and DP_PACE_START are written above this
+ * file by native.kernel_source from the constants of dopri5.py (one definition of the controller). */
 
 static const double DP_A[5][5] = {
     {1.0 / 5},
@@ -31,7 +29,8 @@ static const double DP_E[7] = {71.0 / 57600, 0.0, -71.0 / 16695, 71.0 / 1920, -1
 
 /* Integrate n lanes over [0, duration] with each lane's q held; returns 0. A lane that cannot
  * proceed ends NaN, as in integrate_dopri5: its state or first derivative is not finite (no
- * attempts), its next step would be no larger than DP_MIN_STEP, or it spends max_attempts. attempts_out[0]: the
+ * attempts), its next step would be no larger than DP_MIN_STEP, or it falls behind pace (behind_pace in
+ * dopri5.py: past a tenth of max_attempts, less of the interval covered than its share of them). attempts_out[0]: the
  * largest number of attempts of any lane (the batched loop's count); attempts_out[1]: their sum. */
 int64_t safe_rl_dopri5_interval(int64_t n, const double *x0, const double *q, const double *c,
                                 double duration, double rtol, double atol, int64_t max_attempts,
@@ -107,8 +106,10 @@ int64_t safe_rl_dopri5_interval(int64_t n, const double *x0, const double *q, co
             factor = factor < DP_MIN_FACTOR ? DP_MIN_FACTOR : (factor > DP_MAX_FACTOR ? DP_MAX_FACTOR : factor);
             h = h_try * factor;
             active = !hit && t < duration * (1 - 1e-12);
-            if (active && (h <= DP_MIN_STEP || attempts >= max_attempts)) {
-                stuck = 1;  /* cannot proceed (no larger step meets the error) or the budget is spent */
+            int behind = (double)attempts * DP_PACE_START > (double)max_attempts
+                         && t * (double)max_attempts < duration * (double)attempts;
+            if (active && (h <= DP_MIN_STEP || behind)) {
+                stuck = 1;  /* cannot proceed (no larger step meets the error) or it crawls */
                 break;
             }
         }
