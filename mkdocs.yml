@@ -18,6 +18,7 @@ nav:
   - Safety: safety.md
   - Sweeps on Ray: sweeps.md
   - Systems: systems.md
+  - Config reference: config.md
   - Results: results.md
   - Reproduction: reproduction.md
   - Speed: speed.md

@@ -5,8 +5,10 @@ CACLA loss module's update, the training step compiled as one graph) on ``--runs
 ``--wide-runs`` lanes, and the same step eager. Reference, written for this comparison: one run
 at a time in a Python loop, ``scipy.integrate.solve_ivp`` (RK45) per 0.25 s interval on the same
 feedback law, and a numpy RBF CACLA update. With the ``bench`` extra installed, also the
-hand-written numba loop of ``benchmarks/numba_cacla.py`` (one run, RK4 × 40, the same features
-and updates, compiled). All are measured in the same process; the ratios are printed.
+hand-written numba loops of ``benchmarks/numba_cacla.py`` (one run, the same features and
+updates, compiled; the interval RK4 × 40, or Table 1's Dormand–Prince with the same tolerances,
+goal location and CLF-aware step acceptance). All are measured in the same process; the ratios
+are printed (per core: ours runs on one thread, as each numba loop does).
 
     python benchmarks/bench_training.py [--runs 20] [--wide-runs 200] [--trials 30] [--integrator native|torch|dopri5]
 """
@@ -111,20 +113,21 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     ref = reference_cacla(args.ref_steps)
     print(f"reference (1 lane, scipy solve_ivp per interval, numpy RBF): {ref:10.1f} lane-steps/s")
+    rivals = {}
     try:
         import numba_cacla
     except ImportError:  # the bench extra is not installed
-        numba_rate = None
-        print("numba one-lane loop: not measured (pip install -e .[bench])")
+        print("numba one-lane loops: not measured (pip install -e .[bench])")
     else:
-        numba_rate, numba_first = numba_cacla.lane_steps_per_second()
-        print(f"numba one-lane loop (benchmarks/numba_cacla.py):             {numba_rate:10.1f} lane-steps/s  "
-              f"(first call {numba_first:.1f} s)")
+        for name, dopri5 in (("rk4x40", False), ("dopri5", True)):
+            rivals[name], first = numba_cacla.lane_steps_per_second(dopri5=dopri5)
+            print(f"numba one-lane loop, {name} (benchmarks/numba_cacla.py):     {rivals[name]:10.1f} lane-steps/s  "
+                  f"(first call {first:.1f} s)")
     label = {"native": "rk4x40 native", "torch": "rk4x40 torch, no C", "dopri5": "dopri5 native"}[args.integrator]
     lanes = [args.runs] + ([args.wide_runs] if args.wide_runs else [])
     for n in lanes:
         rate, seconds, first = ours(n, args.trials, args.integrator)
-        vs_numba = f"; {rate / numba_rate:.2f}x numba per core" if numba_rate else ""
+        vs_numba = "".join(f"; {rate / r:.2f}x numba {name}" for name, r in rivals.items())
         print(f"safe_rl {n:4d} lanes, {label}, compiled step: {rate:10.1f} lane-steps/s  "
               f"({seconds:.1f} s for {n}x{args.trials} trials; first call {first:.1f} s)  "
               f"{rate / ref:.1f}x the reference{vs_numba}")

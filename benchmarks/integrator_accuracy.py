@@ -17,7 +17,7 @@ from pathlib import Path
 import torch
 
 from safe_rl import make_env
-from safe_rl.evaluation import constant_parameter_steps
+from safe_rl.evaluation import parameter_steps
 from safe_rl.integration import Integrator
 from safe_rl.integration.integrator import IntegratorConfig
 from safe_rl.systems import Pendulum
@@ -40,7 +40,7 @@ def end_times(config: IntegratorConfig) -> tuple[list[float], int]:
     u_max = env.base_env.system.params.u_max
     action = torch.tensor([[f * u_max] for f in FRACTIONS], dtype=torch.float64)
     end, violations = [math.nan] * len(FRACTIONS), 0
-    for nxt in constant_parameter_steps(env, action):
+    for nxt in parameter_steps(env, action):
         for i in range(len(FRACTIONS)):
             if math.isnan(end[i]):
                 violations += int(nxt["lyapunov_violation"][i])

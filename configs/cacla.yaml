@@ -14,7 +14,7 @@ cacla:
   alpha_actor: 0.1
   sigma_start: 0.225
   sigma_end: 0.0
-  actor_init: 0.5       # initial actor output in units of u_max (the paper does not say)
+  actor_init: 0.5       # initial actor output in units of param_unit (the pendulum's: u_max; the paper does not say)
   actor_target: applied # move toward the w that was applied (after the safety mapping)
 rbf:
   centers: [34, 31]

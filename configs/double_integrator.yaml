@@ -1,7 +1,7 @@
 # CACLA on the double integrator: the agent picks where, inside the interval of
 # torques that make L = xᵀPx fall at rate α (|u| <= 1), the base controller acts: w = 0 is the
-# lowest admissible torque, w = 1 the highest. Every w is safe. Constant w: 2.91 s at best
-# (w = 0.31), 5.68 s at w = 0.5; time-optimal under |u| <= 1 alone: 2.0 s (`safe-rl bound`).
+# lowest admissible torque, w = 1 the highest. Every w is safe. The end-times of constant w and
+# the time-optimal bound under |u| <= 1 alone: `safe-rl bound --system double_integrator`.
 name: double_integrator
 algorithm: cacla
 system: double_integrator
@@ -22,10 +22,10 @@ rbf:
   width_scale: 1.0
   normalize: false
 integrator:
-  # 20 RK4 substeps (5 ms), not 5: w = 0 and w = 1 are bang-bang, so the torque jumps inside a
-  # step. With 5 substeps L rose by up to 5.5e-5 over an interval near the goal (34 audit
-  # violations in 300 trials); with 20 none (tests/test_double_integrator.py). dopri5 is exact
-  # too but its step rejections at every switch cost about 3x more per step (160 vs 57 ms here).
+  # 20 RK4 substeps (5 ms): w = 0 and w = 1 are bang-bang, so the torque jumps inside a step;
+  # coarser steps need the integrator's CLF-aware refinement near the goal
+  # (tests/test_double_integrator.py). dopri5 resolves the switches too, by rejecting steps at
+  # each, which costs more per decision.
   method: rk4
   substeps: 20
   chunk: 20

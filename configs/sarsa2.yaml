@@ -13,7 +13,7 @@ sarsa:
   alpha: 0.3
   epsilon_start: 0.1
   epsilon_end: 0.0
-  values: [0.1, 0.5]        # in units of u_max
+  values: [0.1, 0.5]        # in units of param_unit (the pendulum's: u_max), see docs/config.md
 rbf:
   centers: [34, 31]     # 1054 units over theta in [-pi, pi) (periodic) x theta_dot in [-3, 3]
   width_scale: 1.0

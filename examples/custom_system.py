@@ -101,7 +101,8 @@ def main(argv: list[str] | None = None) -> int:
         gamma=0.9, seed=args.seed, checkpoint_every=10**9,
         rbf=RBFConfig(centers=[15, 15]),
         cacla=CaclaConfig(sigma_start=1.0, actor_init=1.0),
-        integrator=IntegratorConfig(method="rk4", substeps=5, chunk=5, compile=False),
+        # dopri5, CLF-aware; no native kernel, so a run of 50+ trials compiles its torch interval
+        integrator=IntegratorConfig(),
     )
     result = train(cfg, progress=not args.no_progress)
     rec = result.records

@@ -27,6 +27,7 @@ _EXPORTS = {
     "DoubleIntegrator": "safe_rl.systems", "Pendulum": "safe_rl.systems", "make_system": "safe_rl.systems",
     "register_system": "safe_rl.systems", "CLFSafetyFilter": "safe_rl.transforms",
     "DiscreteParameter": "safe_rl.transforms", "LyapunovConstraint": "safe_rl.transforms",
+    "check_system": "safe_rl.check",
 }
 
 __all__ = sorted([*_EXPORTS, "register_gym_envs"])

@@ -130,20 +130,11 @@ def constant_parameter_end_times(system: str, values: list[float], *, integrator
     ``until_first``: stop at the first decision in which some lane arrives (the others are NaN):
     enough to find the fastest.
     """
-    from safe_rl.evaluation import constant_parameter_steps
+    from safe_rl.evaluation import parameter_steps, trial_end_times
 
-    n = len(values)
-    env = make_env(system, num_envs=n, integrator=integrator, device=device, **system_kwargs)
+    env = make_env(system, num_envs=len(values), integrator=integrator, device=device, **system_kwargs)
     action = torch.tensor(values, dtype=env.base_env.dtype, device=device).unsqueeze(-1)
-    end = torch.full((n,), math.nan, dtype=torch.float64)
-    finished = torch.zeros(n, dtype=torch.bool)
-    for nxt in constant_parameter_steps(env, action):
-        done = nxt.get("done").squeeze(-1).cpu() & ~finished
-        term = nxt.get("terminated").squeeze(-1).cpu()
-        end = torch.where(done & term, nxt.get("time").squeeze(-1).cpu().double(), end)
-        finished |= done
-        if until_first and bool((done & term).any()):
-            break
+    end, _ = trial_end_times(parameter_steps(env, action), until_first=until_first)
     return end.tolist()
 
 

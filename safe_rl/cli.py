@@ -7,6 +7,7 @@ import dataclasses
 import json
 import math
 import sys
+import time
 from pathlib import Path
 
 
@@ -90,9 +91,9 @@ def _train(args: argparse.Namespace) -> int:
             cfg.validate()
         except ValueError as err:
             raise ValueError(f"--{str(err).split(' ')[0]}: {err}") from None
-    if not args.out.strip():
+    if args.out is not None and not args.out.strip():
         raise ValueError("--out must name a folder, got ''")
-    out = Path(args.out)
+    out = Path(DEFAULT_TRAIN_OUT if args.out is None else args.out)
     records_path, ckpt = experiment_paths(out, cfg.name)
     if args.resume and args.overwrite:
         raise ValueError("--resume continues the run in the folder and --overwrite replaces it; give one")
@@ -100,27 +101,106 @@ def _train(args: argparse.Namespace) -> int:
         raise ValueError(f"--resume: no checkpoint at {ckpt}")
     if not (args.resume or args.overwrite) and (ckpt.exists() or records_path.exists()):
         raise ValueError(f"{records_path.parent} holds a run already; --resume continues it, --overwrite replaces it")
+    if not args.no_check and _quick_check([cfg]):  # before anything is written
+        return 1
+    if args.out is None:
+        print(f"safe-rl train: no --out given; writing to {records_path.parent}/", file=sys.stderr)
     try:
         records_path.parent.mkdir(parents=True, exist_ok=True)
     except OSError as err:
         raise ValueError(f"--out {out}: cannot create {records_path.parent} ({err.strerror})") from None
     # the config this run trains, overrides included (written before training: an interrupted run has it too)
-    (records_path.parent / "config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2) + "\n")
+    from safe_rl.files import write_atomically
+
+    text = json.dumps(dataclasses.asdict(cfg), indent=2) + "\n"
+    write_atomically(records_path.parent / "config.json", lambda fh: fh.write(text.encode()))
     logger = _make_logger(args.logger, cfg.name, records_path.parent / "logs") if args.logger else None
-    result = train(cfg, checkpoint=ckpt, resume=args.resume, progress=not args.no_progress, logger=logger)
+    earlier, complete = _earlier_train_seconds(records_path.parent) if args.resume else (0.0, True)
+    _write_train_seconds(records_path.parent, earlier, False)  # a call killed from here on leaves "at least"
+    start = time.perf_counter()
+    try:
+        result = train(cfg, checkpoint=ckpt, resume=args.resume, progress=not args.no_progress, logger=logger)
+    finally:  # (an interrupted call's time counts too: a later --resume adds to it)
+        whole = earlier + time.perf_counter() - start
+        _write_train_seconds(records_path.parent, whole, complete)
     result.records.save_npz(records_path)
     s = result.records.summary()
     summary = {"experiment": cfg.name, **s, "paper": cfg.paper_end_time, "seconds": round(result.seconds, 2),
+               "seconds_whole_run": round(whole, 2), "seconds_whole_run_complete": complete,
                "env_steps": result.env_steps, "lane_steps": result.lane_steps, "records": str(records_path)}
     if args.json:
         print(json.dumps(summary))
     else:
         paper = "" if cfg.paper_end_time is None else f" (paper {cfg.paper_end_time:.2f} s)"
+        took = f"in {result.seconds:.1f} s"
+        if args.resume:
+            took += (f" (this call; {whole:.1f} s over the whole run)" if complete else
+                     " (this call; the time before --resume is not known)" if earlier == 0 else
+                     f" (this call; at least {whole:.1f} s over the whole run: a call before it was killed)")
         print(f"{cfg.name}: last-trial end-time {s['mean']:.2f} ± {s['std']:.2f} s over {s['runs']} runs{paper}; "
               f"violations {s['violations']}, corrections {s['corrections']}, "
-              f"{result.env_steps} batched steps ({result.lane_steps} lane-steps) in {result.seconds:.1f} s "
-              f"-> {records_path}")
+              f"{result.env_steps} batched steps ({result.lane_steps} lane-steps) {took} -> {records_path}")
+    if args.strict and s["violations"]:
+        print(f"safe-rl: --strict: the audit counted {s['violations']} violations (steps where L rose past the "
+              f"tolerance or began outside the certified set); records in {records_path}", file=sys.stderr)
+        return 1
     return 0
+
+
+def _quick_check(configs) -> bool:
+    """Run the quick :func:`~safe_rl.check.check_system` on each distinct system of ``configs``;
+    on the first failure print it in one line on stderr and return True."""
+    from safe_rl.check import check_system
+
+    seen = set()
+    for cfg in configs:
+        key = (cfg.system, json.dumps(cfg.system_params, sort_keys=True))
+        if key in seen:
+            continue
+        seen.add(key)
+        report = check_system(cfg.system, quick=True, system_params=cfg.system_params)
+        if not report.passed:
+            print(f"safe-rl: the check of system {cfg.system} failed, nothing trained: "
+                  f"{report.failures[0].line(report.state_names)}; `safe-rl check --system {cfg.system}` runs "
+                  "every check, --no-check trains anyway", file=sys.stderr)
+            return True
+    return False
+
+
+def _check(args: argparse.Namespace) -> int:
+    from safe_rl.check import check_system
+
+    report = check_system(args.system, quick=args.quick, seed=args.seed)
+    print(json.dumps(report.as_dict(), allow_nan=False) if args.json else report)
+    return 0 if report.passed else 1
+
+
+#: where ``safe-rl train`` writes without ``--out`` (it says so)
+DEFAULT_TRAIN_OUT = "runs"
+#: a run folder's record of its training time over every call of ``safe-rl train`` (``--resume`` adds to it)
+TRAIN_SECONDS_FILE = "train_seconds.json"
+
+
+def _earlier_train_seconds(folder: Path) -> tuple[float, bool]:
+    """``(seconds, complete)``: the training time of the earlier calls on ``folder``, and whether it
+    covers them all (``False`` where one was killed before it could write it, or none was recorded)."""
+    from safe_rl.files import read_regular_file
+
+    try:
+        data = json.loads(read_regular_file(folder / TRAIN_SECONDS_FILE, 10_000))
+        seconds, complete = float(data["seconds"]), data["complete"]
+        if not (math.isfinite(seconds) and seconds >= 0 and isinstance(complete, bool)):
+            raise ValueError("not a time")
+    except (OSError, ValueError, KeyError, TypeError):  # none, or not one this command wrote
+        return 0.0, False
+    return seconds, complete
+
+
+def _write_train_seconds(folder: Path, seconds: float, complete: bool) -> None:
+    from safe_rl.files import write_atomically
+
+    text = json.dumps({"seconds": round(seconds, 3), "complete": complete}) + "\n"
+    write_atomically(folder / TRAIN_SECONDS_FILE, lambda fh: fh.write(text.encode()))
 
 
 def _make_logger(kind: str, name: str, folder):
@@ -156,6 +236,11 @@ def _sweep(args: argparse.Namespace) -> int:
     from safe_rl.sweeps import run_sweep
 
     check_workers(args.workers)
+    if not args.no_check:
+        from safe_rl.sweeps.spec import load_sweep
+
+        if _quick_check([p.config for p in load_sweep(args.sweep).points]):
+            return 1
     rows = run_sweep(args.sweep, args.out, resume=args.resume, address=args.address, workers=args.workers,
                      progress=not args.no_progress)
     out = Path(args.out)
@@ -194,6 +279,8 @@ def _learner_end_times(path: Path):
 
 #: the most each size option of ``safe-rl bound`` may ask for (minutes of work at most here)
 BOUND_LIMITS = {"intervals": 2000, "directions": 1_000_000, "family_values": 257}
+#: the largest per-row time budget ``safe-rl bound --budget`` takes, in seconds (a day)
+BOUND_BUDGET_MOST = 86_400
 
 
 def _bound(args: argparse.Namespace) -> int:
@@ -209,6 +296,9 @@ def _bound(args: argparse.Namespace) -> int:
             raise ValueError(f"--{name.replace('_', '-')} must lie in [1, {most}], got {value}")
     if not 2 <= args.grid <= 10_000:
         raise ValueError(f"--grid must lie in [2, 10000], got {args.grid}")
+    if args.budget is not None and not (0 <= args.budget <= BOUND_BUDGET_MOST):
+        raise ValueError(f"--budget must lie in [0, {BOUND_BUDGET_MOST}] seconds (0: no limit), got {args.budget}")
+    budget = "auto" if args.budget is None else (args.budget or None)
     learners = []
     for path in args.records:  # read first: a bad file fails before minutes of computing
         path = Path(path)
@@ -218,19 +308,20 @@ def _bound(args: argparse.Namespace) -> int:
                               float(np.nanmean(last)), "achieved", f"std {np.nanstd(last):.3f} s", "learner"))
 
     def progress(msg: str) -> None:
-        print(f"safe-rl bound: {msg} ...", file=sys.stderr, flush=True)
+        print(f"safe-rl bound: {msg}", file=sys.stderr, flush=True)
 
     rows = price_of_safety(args.system, grid=args.grid, shooting=args.shooting, intervals=args.intervals,
                            directions=args.directions, family_values=args.family_values, cache=not args.no_cache,
-                           progress=None if args.quiet else progress) + learners
+                           budget=budget, progress=None if args.quiet else progress) + learners
     if args.json:
         print(json.dumps({"system": args.system, "cache": str(ResultCache("bounds").folder),
                           "rows": [{**r.__dict__, "end_time": _finite_or_none(r.end_time)} for r in rows]}))
         return 0
     print(f"price of safety, {args.system}: end-time from the start state to the goal")
     width = max(len(r.label) for r in rows)
-    for r in rows:
-        print(f"  {r.label:<{width}}  {r.end_time:9.4f} s  {r.kind:<14}  {r.detail}")
+    for r in rows:  # a failed or skipped row has no time; its detail says why, on its one line
+        time_ = f"{r.end_time:9.4f} s" if math.isfinite(r.end_time) or r.kind == "achieved" else f"{'—':>9}  "
+        print(f"  {r.label:<{width}}  {time_}  {r.kind:<14}  {' '.join(r.detail.split())}")
     return 0
 
 
@@ -267,6 +358,9 @@ def build_parser() -> argparse.ArgumentParser:
     systems = "a registered system: pendulum, double_integrator, cart_pole, or your own"
 
     parser = argparse.ArgumentParser(prog="safe-rl", description="Safe RL with control Lyapunov functions.")
+    parser.add_argument("--threads", type=int, default=1, metavar="N",
+                        help="torch intra-op threads of this process (default 1: a step's tensors are small, and "
+                             "more threads than free cores slow every step down; Ray tasks use one each)")
     sub = parser.add_subparsers(dest="command", required=True)
     ev = sub.add_parser("evaluate", help="roll out a constant-parameter base controller from the start state")
     ev.add_argument("--system", default="pendulum", metavar="NAME", help=systems)
@@ -278,25 +372,34 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--atol", type=float, default=1e-9, help="dopri5 absolute tolerance")
     ev.add_argument("--substeps", type=int, default=40, help="rk4 steps per decision interval")
     ev.add_argument("--json", action="store_true", help="print one JSON object")
-    ev.add_argument("--plot", metavar="PNG", help="write θ(t), θ̇(t), u(t), L(t) to this file")
+    ev.add_argument("--plot", metavar="PNG",
+                    help="write each state coordinate (named as the system names them), the torque u and L "
+                         "against time to this file")
     ev.add_argument("--overwrite", action="store_true", help="replace --plot if it exists")
     ev.set_defaults(func=_evaluate)
 
     tr = sub.add_parser("train", help="train one experiment from a YAML config")
     tr.add_argument("config", help="experiment file, e.g. configs/cacla.yaml")
-    tr.add_argument("--out", default="runs", help="output folder (records and checkpoint under OUT/NAME/)")
+    tr.add_argument("--out", default=None,
+                    help="output folder: records and checkpoint under OUT/NAME/ (default: ./runs, said on stderr)")
     tr.add_argument("--quick", action="store_true", help="a few runs x a few trials (smoke test)")
     tr.add_argument("--resume", action="store_true", help="continue from OUT/NAME/checkpoint.pt")
     tr.add_argument("--overwrite", action="store_true", help="replace a run already in OUT/NAME/")
     tr.add_argument("--logger", choices=["csv", "tensorboard"], default=None,
                     help="write every trial's scalars with a TorchRL logger under OUT/NAME/logs")
     tr.add_argument("--runs", type=int, default=None, help="override the config's runs")
-    tr.add_argument("--trials", type=int, default=None, help="override the config's trials")
+    tr.add_argument("--trials", type=int, default=None,
+                    help="override the config's trials (at least 2: exploration falls from its start value at the "
+                         "first trial to its end value at the last, which is the greedy one)")
     tr.add_argument("--seed", type=int, default=None, help="override the config's seed")
     tr.add_argument("--no-compile", action="store_true",
                     help="compile nothing: the training step and the integrator run eagerly (same numbers to rounding)")
     tr.add_argument("--no-progress", action="store_true", help="no progress bar")
     tr.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    tr.add_argument("--no-check", action="store_true",
+                    help="skip the quick check of the system's CLF conditions before training (see safe-rl check)")
+    tr.add_argument("--strict", action="store_true",
+                    help="exit with status 1 if the audit counts any violation during training")
     tr.set_defaults(func=_train)
 
     rp = sub.add_parser("reproduce", help="the paper's Table 1 and Figures 2-4")
@@ -321,16 +424,34 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--workers", type=int, default=None, help="cores of the local Ray (default: all)")
     sw.add_argument("--no-progress", action="store_true", help="no progress bars")
     sw.add_argument("--json", action="store_true", help="print the rows as one JSON list")
+    sw.add_argument("--no-check", action="store_true",
+                    help="skip the quick check of each point's system before training (see safe-rl check)")
     sw.set_defaults(func=_sweep)
+
+    ck = sub.add_parser("check", help="try to falsify a system's CLF conditions before training",
+                        description="Falsify the CLF conditions of a system and its controller family over the "
+                                    "certified set: L descends for every w, lyapunov_grad matches autograd, the "
+                                    "controller keeps the torque bounds, the start lies in the set, the feature box "
+                                    "holds the trials, and some constant w reaches the goal. Exit 0: no "
+                                    "counterexample found; 1: a check failed (it prints the state and w).")
+    ck.add_argument("--system", required=True, metavar="NAME", help=systems)
+    ck.add_argument("--quick", action="store_true", help="the cheap form train and sweep run first (about a second)")
+    ck.add_argument("--seed", type=int, default=0, help="seed of the sampling")
+    ck.add_argument("--json", action="store_true", help="print one JSON object: every check with its counterexample")
+    ck.set_defaults(func=_check)
 
     bd = sub.add_parser("bound", help="the price of safety: time-optimal bound against the safe controllers")
     bd.add_argument("--system", default="pendulum", metavar="NAME", help=systems)
     bd.add_argument("--grid", type=int, default=16, help="constant parameters scanned (then refined)")
     bd.add_argument("--records", nargs="*", default=[], metavar="NPZ",
                     help="records.npz files of safe-rl train: add each learner's last-trial end-time")
-    bd.add_argument("--shooting", action=argparse.BooleanOptionalAction, default=None,
+    bd.add_argument("--shooting", "--cross-check", action=argparse.BooleanOptionalAction, default=None,
                     help="cross-check the extremal scan by multiple shooting and solve the held-torque optimum "
-                         "(default: for two-dimensional states)")
+                         "(default: for the two-dimensional states of the built-in systems; for a system of "
+                         "your own it is skipped, and said so, unless asked: minutes on some systems)")
+    bd.add_argument("--budget", type=float, default=None, metavar="SECONDS",
+                    help="the most seconds each row may compute before it is a failed row saying so (default: "
+                         "35 for a system of your own, none for the built-in ones; 0: no limit)")
     bd.add_argument("--intervals", type=int, default=None,
                     help="torque intervals of the shooting cross-check (default: at least 100)")
     bd.add_argument("--directions", type=int, default=None,
@@ -359,6 +480,12 @@ def main(argv: list[str] | None = None) -> int:
     from safe_rl.errors import CheckpointError, NonFiniteStateError
 
     args = build_parser().parse_args(argv)
+    if args.threads < 1:
+        print(f"safe-rl: error: --threads must be >= 1, got {args.threads}", file=sys.stderr)
+        return 2
+    import torch
+
+    torch.set_num_threads(args.threads)
     try:
         return args.func(args)
     except (ValueError, CheckpointError) as err:  # ConfigError is a ValueError

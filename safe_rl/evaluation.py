@@ -1,13 +1,22 @@
-"""Roll out a constant-parameter base controller through the constrained env."""
+"""Roll out held base-controller parameters through the constrained env.
+
+:func:`parameter_steps` is the one such rollout (the constant-``w`` trial of ``safe-rl evaluate``,
+the best constant parameter of :mod:`safe_rl.bounds`, the safe seed of
+:mod:`safe_rl.time_optimal` and the continuations of :mod:`safe_rl.safe_family` all step through
+it); :func:`trial_end_times` reads its goal entries.
+"""
 
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable, Iterator
 from dataclasses import asdict, dataclass, field
 
 import torch
+from torchrl.envs import TransformedEnv
 
 from safe_rl.envs.factory import make_env
+from safe_rl.envs.tensor_step import ConstrainedStep
 from safe_rl.integration.integrator import IntegratorConfig
 from safe_rl.transforms.lyapunov_constraint import uncovered_step
 
@@ -37,23 +46,87 @@ class RolloutSummary:
         return out
 
 
-def constant_parameter_steps(env, action: torch.Tensor):
-    """Each step's ``next`` tensordict of every lane of ``env`` sending its constant ``action``
-    (``(N, 1)``) from the reset state, until every lane's trial has ended (the one constant-``w``
-    rollout: :func:`rollout_constant` and :func:`safe_rl.bounds.constant_parameter_end_times`).
+def parameter_steps(env: TransformedEnv, action: torch.Tensor, *, start: torch.Tensor | None = None,
+                    leading: torch.Tensor | None = None,
+                    horizon: int | None = None) -> Iterator[dict[str, torch.Tensor]]:
+    """The one rollout of held parameters through the constrained env: each decision's ``next``
+    entries of every lane of ``env`` (what ``env.step`` writes, by
+    :class:`~safe_rl.envs.tensor_step.ConstrainedStep`: the action mapped into the safe range,
+    the env's interval, the audit).
 
-    A lane whose trial ended keeps stepping from where it stopped until the last one ends;
-    callers read each lane's first ``done``. A caller may stop early by breaking out.
+    Lane ``i`` sends ``leading[i, k]`` at its decision ``k`` while ``k < leading.shape[1]``, then
+    ``action[i]`` (``(N, 1)``) at every decision after. It starts from the env's reset state, or
+    from ``start`` (``(N, n)`` states at time 0, any number of lanes ``N``). A lane whose trial has ended (``done``)
+    is no longer stepped: its entries stay those of its last step. The rollout ends when every
+    lane is done or after ``horizon`` decisions (default: the env's trial limit); a caller may
+    stop early by breaking out.
+
+    Examples:
+        >>> import torch, safe_rl
+        >>> env = safe_rl.make_env("double_integrator", num_envs=2)
+        >>> action = torch.tensor([[0.31], [float("nan")]], dtype=torch.float64)
+        >>> steps = list(parameter_steps(env, action))
+        >>> len(steps), steps[-1]["done"].squeeze(-1).tolist(), steps[0]["action_corrected"].squeeze(-1).tolist()
+        (57, [True, True], [False, True])
     """
-    finished = torch.zeros(env.batch_size[0], dtype=torch.bool, device=env.device)
-    td = env.reset()
-    for _ in range(env.base_env.max_steps):
-        nxt = env.step(td.set("action", action))["next"]
-        yield nxt
-        finished |= nxt["done"].squeeze(-1)
-        if bool(finished.all()):
+    step = ConstrainedStep(env)
+    base = env.base_env
+    n = base.batch_size[0] if start is None else start.shape[0]
+    if action.shape != (n, 1):
+        raise ValueError(f"action must have shape ({n}, 1), got {tuple(action.shape)}")
+    leading = action[:, :0] if leading is None else leading
+    if leading.ndim != 2 or leading.shape[0] != n:
+        raise ValueError(f"leading must have shape ({n}, decisions), got {tuple(leading.shape)}")
+    if start is None:
+        fresh = base.reset_tensors()
+        x, t = fresh["observation"], fresh["time"]
+    else:
+        x, t = start.to(base.dtype), torch.zeros(n, 1, dtype=base.dtype, device=base.device)
+    lanes = torch.arange(n, device=base.device)
+    entries: dict[str, torch.Tensor] | None = None
+    for k in range(base.max_steps if horizon is None else int(horizon)):
+        a = leading[lanes, k:k + 1] if k < leading.shape[1] else action[lanes]
+        out = step(x[lanes], t[lanes], a)
+        if entries is None:
+            entries = out
+        else:  # the running lanes' entries, the others' kept
+            entries = {key: value.index_copy(0, lanes, out[key]) for key, value in entries.items()}
+        yield entries
+        x, t = entries["observation"], entries["time"]
+        lanes = lanes[~out["done"].squeeze(-1)]
+        if lanes.numel() == 0:
             return
-        td = nxt.exclude("reward", "done", "terminated", "truncated")
+
+
+def trial_end_times(entries: Iterable[dict[str, torch.Tensor]], *, until_first: bool = False
+              ) -> tuple[torch.Tensor, int]:
+    """``(end_times (N,), lane_steps)`` of a rollout (:func:`parameter_steps`): each lane's time of
+    its goal entry (NaN if it ended truncated or had not arrived when the rollout stopped) and
+    the lane-steps taken. ``until_first``: stop after the first decision in which some lane
+    arrives (the others cannot be faster).
+
+    Examples:
+        >>> import torch, safe_rl
+        >>> env = safe_rl.make_env("double_integrator", num_envs=2)
+        >>> end, spent = trial_end_times(parameter_steps(env, torch.tensor([[0.31], [1.0]], dtype=torch.float64)))
+        >>> [round(v, 3) for v in end.tolist()], spent
+        ([2.911, 24.579], 276)
+    """
+    end, finished, spent = None, None, 0
+    for nxt in entries:
+        done, arrived = nxt["done"].squeeze(-1).cpu(), nxt["terminated"].squeeze(-1).cpu()
+        if end is None:
+            end = torch.full(done.shape, math.nan, dtype=torch.float64)
+            finished = torch.zeros_like(done)
+        spent += int((~finished).sum())
+        new = done & ~finished
+        end = torch.where(new & arrived, nxt["time"].squeeze(-1).cpu().double(), end)
+        finished |= done
+        if until_first and bool((new & arrived).any()):
+            break
+    if end is None:
+        raise ValueError("trial_end_times needs a rollout of at least one decision")
+    return end, spent
 
 
 def rollout_constant(system: str, w: float, *, integrator: IntegratorConfig | None = None,
@@ -85,7 +158,7 @@ def rollout_constant(system: str, w: float, *, integrator: IntegratorConfig | No
     applied = env.base_env.clamp_param(action)
     record(td["observation"], td["time"], applied)
     min_l = float(sys_.lyapunov(td["observation"])[0])
-    for nxt in constant_parameter_steps(env, action):
+    for nxt in parameter_steps(env, action):
         steps += 1
         violations += int(uncovered_step(nxt).sum())
         corrections += int(nxt["action_corrected"].sum())

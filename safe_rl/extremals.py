@@ -10,8 +10,8 @@ forces ``p ≡ 0``, which no extremal has). The costate equation is linear and h
 state is fixed by the *direction* of ``p(0)``, one angle for a two-dimensional state.
 
 :func:`scan_extremals` integrates a whole fan of such directions as lanes of one batched RK4
-(the costate by automatic differentiation of the system's own ``f`` and ``g``, nothing written
-twice) and records each one's first entry into the goal. Since the optimal trajectory is one
+(:func:`extremal_rk4_step`; the costate by automatic differentiation of the system's own ``f``
+and ``g``, nothing written twice) and records each one's first entry into the goal. Since the optimal trajectory is one
 of these extremals and every extremal is a feasible torque-bounded control, the fastest entry
 over a dense enough fan *is* the global minimum time (for a two-dimensional state, where the
 fan is a dense grid of the circle; for larger states the directions are sampled and the result
@@ -100,6 +100,24 @@ def costate_directions(n: int, count: int, dtype=torch.float64) -> tuple[torch.T
     return d / d.norm(dim=-1, keepdim=True), False
 
 
+def extremal_rk4_step(system: ControlAffineSystem, x: torch.Tensor, p: torch.Tensor,
+                      step: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """One classical RK4 step of the state–costate field (:func:`hamiltonian_field`).
+
+    The same step as :func:`safe_rl.integration.rk4.integrate_rk4` with one substep on the
+    field of ``(x, p)`` (``tests/test_price_of_safety.py`` holds them equal), written out here
+    because the scan renormalises ``p`` after every step: the first stage is evaluated at the
+    renormalised costate, which the integrator's reuse of its last stage cannot do, and the
+    integrator's per-call overhead would dominate a one-step call.
+    """
+    k1x, k1p, _ = hamiltonian_field(system, x, p)
+    k2x, k2p, _ = hamiltonian_field(system, x + 0.5 * step * k1x, p + 0.5 * step * k1p)
+    k3x, k3p, _ = hamiltonian_field(system, x + 0.5 * step * k2x, p + 0.5 * step * k2p)
+    k4x, k4p, _ = hamiltonian_field(system, x + step * k3x, p + step * k3p)
+    return (x + step / 6 * (k1x + 2 * k2x + 2 * k3x + k4x),
+            p + step / 6 * (k1p + 2 * k2p + 2 * k3p + k4p))
+
+
 @torch.no_grad()
 def scan_extremals(system: ControlAffineSystem, directions: torch.Tensor, horizon: float, step: float,
                    *, record: bool = False):
@@ -122,12 +140,7 @@ def scan_extremals(system: ControlAffineSystem, directions: torch.Tensor, horizo
     low, high = system.control_low.to(x), system.control_high.to(x)
     switches, torques = [], [float(_bang(s_prev, low, high)[0, 0])]
     for i in range(int(math.ceil(horizon / step))):
-        k1x, k1p, _ = hamiltonian_field(system, x, p)
-        k2x, k2p, _ = hamiltonian_field(system, x + 0.5 * step * k1x, p + 0.5 * step * k1p)
-        k3x, k3p, _ = hamiltonian_field(system, x + 0.5 * step * k2x, p + 0.5 * step * k2p)
-        k4x, k4p, _ = hamiltonian_field(system, x + step * k3x, p + step * k3p)
-        x = x + step / 6 * (k1x + 2 * k2x + 2 * k3x + k4x)
-        p = p + step / 6 * (k1p + 2 * k2p + 2 * k3p + k4p)
+        x, p = extremal_rk4_step(system, x, p, step)
         p = p / p.norm(dim=-1, keepdim=True)
         new_event = system.goal_event(x)
         hit = (new_event <= 0) & torch.isinf(entry)

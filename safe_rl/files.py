@@ -1,17 +1,20 @@
-"""Files from elsewhere read as data: regular files only, of bounded size, never blocking.
+"""Files from elsewhere read as data, and the package's own files written whole.
 
 Configs, sweep files, records and sweep manifests come from the user or from other runs. A
 directory, FIFO, socket or device is refused before anything is read (``/dev/zero`` never ends, a
 FIFO blocks until someone writes), and the number of bytes read is bounded whatever size the file
-reports. Importable without torch (the CLI checks its inputs before any work).
+reports. What the package writes for a later run to read (records, checkpoints, manifests, cache
+entries) goes through :func:`write_atomically`: a reader sees the old file or the new one, never
+a part. Importable without torch (the CLI checks its inputs before any work).
 """
 
 from __future__ import annotations
 
 import os
+import secrets
 import stat
 from pathlib import Path
-from typing import BinaryIO
+from typing import BinaryIO, Callable
 
 
 _FILE_KINDS = ((stat.S_ISDIR, "a directory"), (stat.S_ISFIFO, "a FIFO"), (stat.S_ISSOCK, "a socket"),
@@ -77,3 +80,37 @@ def read_regular_file(path: str | Path, max_bytes: int) -> bytes:
     if len(data) > max_bytes:
         raise ValueError(f"{path}: larger than {max_bytes:,} bytes")
     return data
+
+
+def write_atomically(path: str | Path, write: Callable[[BinaryIO], object], *, mode: int = 0o666) -> None:
+    """Write ``path`` whole: ``write(fh)`` fills a new file beside it, which then replaces ``path``.
+
+    An interruption (an error in ``write``, ``kill -9``, a full disk) leaves ``path`` as it was;
+    the temporary file, named ``.tmp-*`` in the same folder, is removed on an error. The new file
+    is created with ``mode`` less the umask, as ``open`` creates one.
+
+    Examples:
+        >>> import tempfile
+        >>> from pathlib import Path
+        >>> folder = Path(tempfile.mkdtemp())
+        >>> write_atomically(folder / "a.txt", lambda fh: fh.write(b"new"))
+        >>> def broken(fh):
+        ...     fh.write(b"half")
+        ...     raise OSError("disk full")
+        >>> write_atomically(folder / "a.txt", broken)
+        Traceback (most recent call last):
+        ...
+        OSError: disk full
+        >>> (folder / "a.txt").read_bytes(), sorted(p.name for p in folder.iterdir())
+        (b'new', ['a.txt'])
+    """
+    path = Path(path)
+    tmp = path.with_name(f".tmp-{path.stem}-{secrets.token_hex(8)}{path.suffix}")
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_CLOEXEC", 0), mode)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            write(fh)
+        os.replace(tmp, path)
+    finally:
+        if os.path.lexists(tmp):
+            os.unlink(tmp)

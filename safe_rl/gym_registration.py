@@ -1,9 +1,22 @@
-"""The gymnasium ids of safe_rl, registered without importing torch (the env loads on ``make``)."""
+"""The gymnasium ids of safe_rl, registered without importing torch (the env loads on ``make``).
+
+* ``safe_rl/Pendulum-v0``: the paper's pendulum.
+* ``safe_rl/CLF-v0``: any system, named by ``system=`` (required): a registered name
+  (``"double_integrator"``, ``"cart_pole"``, one of ``register_system``), ``"module:ClassName"``
+  (looked for in the current folder first, then on the import path) or a ``safe_rl.systems``
+  entry point, e.g. ``gymnasium.make("safe_rl/CLF-v0", system="my_system:MySystem")``.
+
+Every other keyword goes to :func:`safe_rl.make_env`; the defaults, the integrator's among them,
+are listed in :class:`safe_rl.envs.gym_adapter.GymCLFEnv`.
+"""
 
 from __future__ import annotations
 
+#: the generic id: any system, by ``system=``
+GENERIC_ID = "safe_rl/CLF-v0"
+
 #: id -> keyword arguments of :class:`safe_rl.envs.gym_adapter.GymCLFEnv`
-GYM_IDS = {"safe_rl/Pendulum-v0": {"system": "pendulum"}}
+GYM_IDS = {"safe_rl/Pendulum-v0": {"system": "pendulum"}, GENERIC_ID: {"system": None}}
 
 
 def register_gym_envs() -> None:

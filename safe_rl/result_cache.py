@@ -51,9 +51,10 @@ import os
 import platform
 import stat
 import sys
-import tempfile
 from pathlib import Path
 from typing import Any, Callable, Iterable
+
+from safe_rl.files import write_atomically
 
 log = logging.getLogger(__name__)
 
@@ -347,14 +348,8 @@ class ResultCache:
         name, blob = self._name(key)
         try:
             self.folder.mkdir(parents=True, exist_ok=True, mode=0o700)
-            fd, tmp = tempfile.mkstemp(dir=self.folder, prefix=".tmp-", suffix=".json")
-            try:
-                with os.fdopen(fd, "w") as fh:
-                    json.dump({"key": blob, "value": value}, fh)
-                os.replace(tmp, self.folder / f"{name}.json")
-            finally:
-                if os.path.lexists(tmp):
-                    os.unlink(tmp)
+            text = json.dumps({"key": blob, "value": value})
+            write_atomically(self.folder / f"{name}.json", lambda fh: fh.write(text.encode()), mode=0o600)
         except OSError as err:
             log.warning("could not write the cache entry under %s (%s)", self.folder, err)
 

@@ -10,8 +10,9 @@ value ``w`` (a grid, or every sequence of ``lookahead`` values from it) is follo
 fastest continuation is applied. Because the base policies are among the candidates'
 continuations, the estimate can only fall from one decision to the next: the policy found is
 never slower than the best base policy from the start (rollout's cost improvement), and each
-of its steps is a real step of the env (the same integrator, safety transform's range), so the
-time it reports is achieved, an upper bound on the family's optimum.
+of its steps is a real step of the constrained env (:func:`safe_rl.evaluation.parameter_steps`:
+the same integrator, the safety transform's range and audit), so the time it reports is
+achieved, an upper bound on the family's optimum.
 
 Examples:
     >>> from safe_rl.safe_family import best_family_policy
@@ -30,6 +31,7 @@ import numpy as np
 import torch
 
 from safe_rl.envs.factory import make_env
+from safe_rl.evaluation import parameter_steps, trial_end_times
 from safe_rl.integration.integrator import IntegratorConfig
 from safe_rl.systems.base import ControlAffineSystem
 
@@ -47,28 +49,18 @@ class FamilyPolicyResult:
     lane_steps: int  # env lane-steps spent
 
 
-def _finish(step, x: torch.Tensor, first: torch.Tensor, base: torch.Tensor, horizon: int, dt: float):
-    """End-times (s, from ``x``) of lanes that apply the rows of ``first`` then ``base`` constantly.
+def _finish(env, x: torch.Tensor, first: torch.Tensor, base: torch.Tensor, horizon: int):
+    """End-times (s, from ``x``) of lanes that apply the rows of ``first`` then ``base`` constantly,
+    through the constrained env (:func:`~safe_rl.evaluation.parameter_steps`).
 
     Returns ``(end_times, lane_steps)``; lanes still out of the goal after ``horizon`` decisions,
     or once some lane has arrived before they could (they cannot be the fastest), count as ``inf``.
     """
-    n = x.shape[0]
-    t = torch.zeros(n, 1, dtype=x.dtype, device=x.device)
-    end = torch.full((n,), math.inf, dtype=torch.float64)
-    alive = torch.arange(n, device=x.device)
-    x, spent = x.clone(), 0
-    for k in range(horizon):
-        if alive.numel() == 0 or bool(end.min() <= k * dt):  # nothing still running can be faster
-            break
-        w = first[alive, k] if k < first.shape[1] else base[alive]
-        out = step(x[alive], t[alive], w.unsqueeze(-1))
-        spent += alive.numel()
-        hit = out["terminated"].squeeze(-1)
-        end[alive[hit].cpu()] = out["time"].squeeze(-1)[hit].double().cpu()
-        x[alive], t[alive] = out["observation"], out["time"]
-        alive = alive[~hit]
-    return end, spent
+    if horizon < 1:
+        return torch.full((x.shape[0],), math.inf, dtype=torch.float64), 0
+    steps = parameter_steps(env, base.unsqueeze(-1), start=x, leading=first, horizon=horizon)
+    end, spent = trial_end_times(steps, until_first=True)
+    return torch.nan_to_num(end, nan=math.inf), spent
 
 
 def _pick(end: torch.Tensor, first_values: torch.Tensor, previous: float) -> int:
@@ -95,7 +87,9 @@ def best_family_policy(system: str | ControlAffineSystem, *, values: int = 17, b
         horizon: decisions before a continuation counts as never arriving (default: the
             system's trial limit).
     """
-    env = make_env(system, num_envs=1, integrator=integrator, device=device, **system_kwargs)
+    # a horizon given is the env's trial limit too (which then ends no continuation before it)
+    env = make_env(system, num_envs=1, integrator=integrator, device=device,
+                   max_steps=None if horizon is None else int(horizon), **system_kwargs)
     base_env = env.base_env
     sys_ = base_env.system
     if values < 1 or lookahead < 1:
@@ -111,12 +105,10 @@ def best_family_policy(system: str | ControlAffineSystem, *, values: int = 17, b
     combos = torch.tensor(list(itertools.product(range(len(grid)), repeat=lookahead)), device=device)
     first = grid[combos].repeat_interleave(len(base), 0)  # (sequences × bases, lookahead)
     cont = base.repeat(len(combos))
-    step = base_env.step_tensors
 
     x = sys_.start_state(1, dtype=base_env.dtype, device=device)
-    start_times, spent = _finish(step, x.expand(len(base), -1), torch.empty(len(base), 0, dtype=base.dtype,
-                                                                             device=device), base, horizon,
-                                 base_env.dt)
+    start_times, spent = _finish(env, x.expand(len(base), -1), torch.empty(len(base), 0, dtype=base.dtype,
+                                                                            device=device), base, horizon)
     k_best = int(torch.argmin(start_times))
     base_time, base_param = float(start_times[k_best]), float(base[k_best])
     params: list[float] = []
@@ -125,13 +117,13 @@ def best_family_policy(system: str | ControlAffineSystem, *, values: int = 17, b
         # a continuation slower than the known one is never picked: stop integrating it there
         left = horizon - decision if not math.isfinite(estimate) else \
             min(horizon - decision, int(math.ceil((estimate - elapsed) / base_env.dt + 1e-9)))
-        end, used = _finish(step, x.expand(len(first), -1), first, cont, left, base_env.dt)
+        end, used = _finish(env, x.expand(len(first), -1), first, cont, left)
         spent += used
         estimate = min(estimate, elapsed + float(end.min()))
         if not bool(torch.isfinite(end).any()):
             return FamilyPolicyResult(math.inf, params, base_time, base_param, len(grid), lookahead, spent)
         w = first[_pick(end, first[:, 0], params[-1] if params else base_param), :1].reshape(1, 1)
-        out = step(x, torch.zeros(1, 1, dtype=x.dtype, device=device), w)
+        out = next(parameter_steps(env, w, start=x, horizon=1))  # the decision taken
         spent += 1
         params.append(float(w))
         if bool(out["terminated"].any()):

@@ -3,8 +3,9 @@
 The question the price of safety asks: how fast could *any* controller bring the system from
 the start to the goal if only ``low ≤ u ≤ high`` had to hold (no CLF)? :func:`minimum_time_solve`
 transcribes it: ``N`` intervals of equal length ``T/N`` with a constant torque ``u_k`` each,
-the states ``x_k`` at the nodes as free variables, RK4 substeps inside an interval as the
-continuity constraints ``x_{k+1} = Φ(x_k, u_k, T/N)``, the goal as the terminal constraint
+the states ``x_k`` at the nodes as free variables, RK4 substeps inside an interval (the env's
+:func:`~safe_rl.integration.rk4.integrate_rk4`) as the continuity constraints
+``x_{k+1} = Φ(x_k, u_k, T/N)``, the goal as the terminal constraint
 ``goal_event(x_N) ≤ 0``, and ``T`` as the objective. The first guess is the system's own safe
 controller ``κ(·, w)``: its trial through the package's env gives the nodes and torques, so the
 solve starts from a swing-up that already works and only has to make it faster.
@@ -34,7 +35,9 @@ from scipy.integrate import solve_ivp
 from scipy.optimize import minimize
 
 from safe_rl.envs.factory import make_env
+from safe_rl.evaluation import parameter_steps
 from safe_rl.integration.integrator import IntegratorConfig
+from safe_rl.integration.rk4 import integrate_rk4
 from safe_rl.systems.base import ControlAffineSystem
 
 #: fixed-step RK4 for the safe trial that seeds the guess: robust where a safe law chatters
@@ -63,18 +66,16 @@ def _unwrap(states: np.ndarray, periods: tuple[float | None, ...]) -> np.ndarray
 
 
 def safe_seed(system: ControlAffineSystem, w: float, *, integrator: IntegratorConfig | None = None):
-    """``(nodes, torques, end_time)`` of the safe trial ``κ(·, w)``, one node per decision (angles unwrapped)."""
+    """``(nodes, torques, end_time)`` of the safe trial ``κ(·, w)``, one node per decision (angles
+    unwrapped), by :func:`safe_rl.evaluation.parameter_steps`; each torque is ``κ`` at its node
+    under the parameter the env applied."""
     env = make_env(system, num_envs=1, integrator=integrator or SEED_INTEGRATOR)
-    td = env.reset()
-    w_t = torch.full((1, 1), float(w), dtype=env.base_env.dtype)
-    nodes, torques = [td["observation"][0].numpy().copy()], []
-    while True:
-        torques.append(float(system.controller(td["observation"], w_t)[0, 0]))
-        nxt = env.step(td.set("action", w_t))["next"]
-        nodes.append(nxt["observation"][0].numpy().copy())
-        if bool(nxt["done"].any()):
-            break
-        td = nxt
+    state = env.base_env.reset_tensors()["observation"]
+    nodes, torques = [state[0].numpy().copy()], []
+    for nxt in parameter_steps(env, torch.full((1, 1), float(w), dtype=env.base_env.dtype)):
+        torques.append(float(system.controller(state, nxt["applied_param"])[0, 0]))
+        state = nxt["observation"]
+        nodes.append(state[0].numpy().copy())
     if bool(nxt["truncated"].any()):
         raise ValueError(f"the safe controller with w = {w} does not reach the goal within {len(torques)} decisions")
     return _unwrap(np.array(nodes), system.periods), np.array(torques), float(nxt["time"])
@@ -107,17 +108,17 @@ class _Transcription:
         return float(tau) if self.hold is None else (self.n - 1) * self.hold + float(tau)
 
     def flow(self, x: np.ndarray, u: np.ndarray, h: np.ndarray) -> np.ndarray:
-        """RK4 over every interval at once, interval ``k`` of length ``h[k]``."""
+        """RK4 (:func:`~safe_rl.integration.rk4.integrate_rk4`) over every interval at once,
+        interval ``k`` of length ``h[k]``: its dynamics scaled by ``h[k]`` over a unit of time, so
+        that the one fixed step ``1 / substeps`` is ``h[k] / substeps`` for each."""
         sys_ = self.system
-        xt, ut = torch.from_numpy(x), torch.from_numpy(u).unsqueeze(-1)
-        step = torch.from_numpy(h / self.substeps).unsqueeze(-1)
-        for _ in range(self.substeps):
-            k1 = sys_.dynamics(xt, ut)
-            k2 = sys_.dynamics(xt + 0.5 * step * k1, ut)
-            k3 = sys_.dynamics(xt + 0.5 * step * k2, ut)
-            k4 = sys_.dynamics(xt + step * k3, ut)
-            xt = xt + step / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-        return xt.numpy()
+        u_h = torch.from_numpy(np.stack((u, h), -1))  # (N, 2): each interval's torque and length
+
+        def scaled(xt: torch.Tensor, uh: torch.Tensor) -> torch.Tensor:
+            return uh[:, 1:] * sys_.dynamics(xt, uh[:, :1])
+
+        return integrate_rk4(scaled, torch.from_numpy(x), u_h, 1.0, substeps=self.substeps,
+                             chunk=self.substeps).x.numpy()
 
     def continuity(self, z: np.ndarray) -> np.ndarray:
         tau, u, xs = self.split(z)

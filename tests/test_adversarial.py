@@ -2,9 +2,11 @@
 
 The claim under test: in parameter mode every action keeps ``L`` from rising (beyond the audit's
 tolerance) from any state of the start's level set, and in filtered torque mode wherever the filter
-is feasible. A small budget runs in the quick suite; ``slow`` runs a larger one. Combinations
-where the claim is known not to hold are marked ``xfail(strict=True)``: if they start holding, the
-test says so. Counts of violations and of ``filter_infeasible`` steps are printed (``-s``).
+is feasible. A small budget runs in the quick suite; ``slow`` runs a larger one, ``long`` the
+largest. Every combination is one the claim covers (the cart-pole's default force bound is proved
+to leave no state of its level set without an admissible force,
+:mod:`safe_rl.systems.cart_pole_feasibility`). Counts of violations and of ``filter_infeasible``
+steps are printed (``-s``).
 """
 
 from __future__ import annotations
@@ -20,10 +22,8 @@ from safe_rl.integration.integrator import IntegratorConfig
 
 SYSTEMS = ["pendulum", "double_integrator", "cart_pole"]
 ADVERSARIES = ["nan", "inf", "huge", "subnormal", "alternating", "uniform"]
-#: (system, mode, start) where rises are known: none. (A 20 N force bound for the cart-pole leaves
-#: states of its level set with no admissible force, and rises there; the 25 N default is proved to
-#: leave none, :mod:`safe_rl.systems.cart_pole_feasibility`.)
-KNOWN_UNSAFE: set[tuple[str, str, str]] = set()
+CASES = [pytest.param(system, mode, start, id=f"{system}-{mode}-{start}")
+         for system in SYSTEMS for mode in ("parameter", "torque") for start in ("start", "level_set")]
 
 
 def _actions(adversary: str, lanes: int, step: int, low: float, high: float, gen: torch.Generator):
@@ -89,18 +89,7 @@ def _run(system: str, mode: str, start: str, adversary: str, lanes: int, steps: 
     return violations, infeasible, lanes * steps
 
 
-def _cases(known: set, skip: set = frozenset()):
-    for system in SYSTEMS:
-        for mode in ("parameter", "torque"):
-            for start in ("start", "level_set"):
-                if (system, mode, start) in skip:
-                    continue
-                marks = [pytest.mark.xfail(strict=True, reason="measured rises, see KNOWN_UNSAFE")] \
-                    if (system, mode, start) in known else []
-                yield pytest.param(system, mode, start, marks=marks, id=f"{system}-{mode}-{start}")
-
-
-@pytest.mark.parametrize("system,mode,start", list(_cases(KNOWN_UNSAFE)))
+@pytest.mark.parametrize("system,mode,start", CASES)
 def test_no_lyapunov_rise_under_any_adversary(system, mode, start):
     steps = 5 if (system, mode) == ("cart_pole", "torque") else 8  # (eager dopri5: its cost is its attempts)
     totals = [_run(system, mode, start, a, lanes=8, steps=steps) for a in ADVERSARIES]
@@ -111,7 +100,7 @@ def test_no_lyapunov_rise_under_any_adversary(system, mode, start):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("system,mode,start", list(_cases(set(), skip=KNOWN_UNSAFE)))
+@pytest.mark.parametrize("system,mode,start", CASES)
 def test_no_lyapunov_rise_under_any_adversary_long(system, mode, start):
     # the cart-pole's filtered torque runs the eager dopri5, whose cost is its step attempts, not its
     # lanes: fewer steps there (the long check has more of everything)
@@ -129,20 +118,13 @@ LONG_LANES, LONG_STEPS = 2048, 42
 
 @pytest.mark.long
 def test_five_million_adversarial_lane_steps_without_a_rise():
-    """Every system x mode x start the claim covers, every adversary: ≥ 5 million lane-steps, 0 rises.
-
-    Combinations of ``KNOWN_UNSAFE`` (none at present) are left out: the quick check runs them as
-    strict xfails.
-    """
+    """Every system x mode x start, every adversary: ≥ 5 million lane-steps, 0 rises."""
     lane_steps = 0
-    for system in SYSTEMS:
-        for mode in ("parameter", "torque"):
-            for start in ("start", "level_set"):
-                if (system, mode, start) in KNOWN_UNSAFE:
-                    continue
-                totals = [_run(system, mode, start, a, lanes=LONG_LANES, steps=LONG_STEPS) for a in ADVERSARIES]
-                violations, infeasible, steps = (sum(t[i] for t in totals) for i in range(3))
-                print(f"{system} {mode} {start}: {violations} violations, {infeasible} infeasible in {steps} lane-steps")
-                lane_steps += steps
-                assert violations == 0 and infeasible == 0, (system, mode, start)
+    for case in CASES:
+        system, mode, start = case.values
+        totals = [_run(system, mode, start, a, lanes=LONG_LANES, steps=LONG_STEPS) for a in ADVERSARIES]
+        violations, infeasible, steps = (sum(t[i] for t in totals) for i in range(3))
+        print(f"{system} {mode} {start}: {violations} violations, {infeasible} infeasible in {steps} lane-steps")
+        lane_steps += steps
+        assert violations == 0 and infeasible == 0, (system, mode, start)
     assert lane_steps >= 5_000_000

@@ -6,6 +6,7 @@ import math
 
 import numpy as np
 import pytest
+import torch
 
 from safe_rl.bounds import (best_constant_parameter, constant_parameter_end_times, double_integrator_time_optimal,
                             pendulum_energy_lower_bound)
@@ -51,6 +52,50 @@ def test_constant_parameters_as_lanes_match_single_rollouts():
         assert t == pytest.approx(rollout_constant("double_integrator", w).end_time, abs=1e-9)
     w, t = best_constant_parameter("double_integrator", grid=8)
     assert 0.25 < w < 0.4 and t < min(batched) + 0.01  # an 8-point scan lands within 10 ms of w = 0.31
+
+
+def test_parameter_steps_go_through_the_constraint_and_stop_stepping_finished_lanes():
+    """The one rollout maps every action (adversarial leading values too) into the safe range,
+    audits each step, agrees with env.step, and steps a lane no more once its trial has ended."""
+    import safe_rl
+    from safe_rl.evaluation import parameter_steps, trial_end_times
+
+    env = safe_rl.make_env("double_integrator", num_envs=3)
+    action = torch.tensor([[0.31], [0.31], [1.0]], dtype=torch.float64)
+    leading = torch.tensor([[math.nan], [math.inf], [-1e300]], dtype=torch.float64)
+    steps = list(parameter_steps(env, action, leading=leading))
+    first = steps[0]
+    assert first["action_corrected"].squeeze(-1).tolist() == [True, True, True]
+    sys_ = env.base_env.system
+    assert first["applied_param"].squeeze(-1).tolist() == [sys_.param_fallback, sys_.param_high, sys_.param_low]
+    assert not any(bool(s["lyapunov_violation"].any()) for s in steps)
+    # the same trial through TorchRL's env.step, lane by lane
+    td = env.reset()
+    for k, entries in enumerate(steps):
+        td.set("action", leading if k == 0 else action)
+        nxt = env.step(td)["next"]
+        running = ~torch.stack([s["done"] for s in steps[:k]]).any(0) if k else torch.ones_like(nxt["done"])
+        for key in ("observation", "time", "lyapunov", "applied_param"):
+            assert torch.equal(entries[key][running.squeeze(-1)], nxt[key][running.squeeze(-1)]), (k, key)
+        td = nxt.exclude("reward", "done", "terminated", "truncated")
+    # a finished lane keeps its last entries (not stepped again), and is counted once per decision it ran
+    end, spent = trial_end_times(iter(steps))
+    ran = [int(sum(not bool(s["done"][i]) for s in steps[:-1])) + 1 for i in range(3)]
+    assert spent == sum(ran)
+    for i, n in enumerate(ran):
+        assert all(torch.equal(s["observation"][i], steps[n - 1]["observation"][i]) for s in steps[n - 1:])
+        assert end[i].item() == pytest.approx(float(steps[n - 1]["time"][i]))
+
+
+def test_parameter_steps_refuse_mismatched_shapes():
+    import safe_rl
+    from safe_rl.evaluation import parameter_steps
+
+    env = safe_rl.make_env("double_integrator", num_envs=2)
+    with pytest.raises(ValueError, match=r"action must have shape \(2, 1\)"):
+        next(parameter_steps(env, torch.zeros(3, 1, dtype=torch.float64)))
+    with pytest.raises(ValueError, match="leading must have shape"):
+        next(parameter_steps(env, torch.zeros(2, 1, dtype=torch.float64), leading=torch.zeros(2)))
 
 
 def test_bound_cli_refuses_bad_records_before_computing(capsys, tmp_path):

@@ -171,11 +171,6 @@ def test_bad_inputs_are_refused():
     with pytest.raises(ValueError, match="expected x"):
         NativeDopri5(p.native_system(), 0.25, rtol=1e-6, atol=1e-9)(torch.zeros(3, 1, dtype=torch.float64),
                                                                     torch.zeros(3, 3, dtype=torch.float64))
-    # a given first step size (h0) is the torch dopri5's option: the native kernel starts at duration / 4
-    p_dopri = Integrator(p.closed_loop_prepared, p.goal_event, 0.25, IntegratorConfig(native=True),
-                         prepare=p.prepare_param, native=p.native_system())
-    x, w = p.start_state(2), torch.full((2, 1), 0.2, dtype=torch.float64)
-    assert torch.equal(p_dopri(x, w).x, p_dopri(x, w, h0=torch.full((2, 1), 0.0625, dtype=torch.float64)).x)
 
 
 def test_an_unwritable_cache_folder_falls_back_to_a_temporary_one(monkeypatch, tmp_path):

@@ -139,3 +139,39 @@ def test_pendulum_price_of_safety_to_the_global_optimum():
     again = {r.key: r for r in price_of_safety("pendulum")}
     assert time.perf_counter() - start < min(10.0, cold / 3)
     assert {k: r.end_time for k, r in again.items()} == {k: r.end_time for k, r in rows.items()}
+
+
+def test_extremal_rk4_step_is_the_integrators_rk4():
+    """The scan's own RK4 step of the state–costate field equals integrate_rk4's on that field."""
+    from safe_rl.extremals import extremal_rk4_step
+    from safe_rl.integration.rk4 import integrate_rk4
+
+    p_sys = Pendulum()
+    gen = torch.Generator().manual_seed(1)
+    x = torch.randn(64, 2, generator=gen, dtype=torch.float64) * 2
+    p = torch.randn(64, 2, generator=gen, dtype=torch.float64)
+
+    def field(xp: torch.Tensor, _w) -> torch.Tensor:
+        xdot, pdot, _ = hamiltonian_field(p_sys, xp[:, :2], xp[:, 2:])
+        return torch.cat((xdot, pdot), -1)
+
+    with torch.no_grad():
+        ours = torch.cat(extremal_rk4_step(p_sys, x, p, 0.01), -1)
+        theirs = integrate_rk4(field, torch.cat((x, p), -1), None, 0.01, substeps=1, chunk=1).x
+    assert torch.equal(ours, theirs)
+
+
+def test_transcription_flow_is_the_env_rk4_on_each_interval():
+    """Intervals of different lengths in one call: each as integrate_rk4 over its own length."""
+    from safe_rl.integration.rk4 import integrate_rk4
+    from safe_rl.time_optimal import _Transcription
+
+    p_sys = Pendulum()
+    tr = _Transcription(p_sys, np.zeros(2), intervals=3, substeps=4)
+    x = np.array([[np.pi, 0.0], [1.0, -0.5], [-2.0, 1.5]])
+    u, h = np.array([0.225, -0.1, 0.0]), np.array([0.25, 0.1, 0.4])
+    flowed = tr.flow(x, u, h)
+    for k in range(3):
+        alone = integrate_rk4(p_sys.dynamics, torch.from_numpy(x[k:k + 1]), torch.tensor([[u[k]]]), float(h[k]),
+                              substeps=4, chunk=4).x.numpy()
+        np.testing.assert_allclose(flowed[k:k + 1], alone, rtol=0, atol=1e-14)

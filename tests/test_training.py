@@ -150,10 +150,8 @@ def test_shipped_configs_load():
     ("name: x\nalgorithm: ppo\n", "algorithm: expected one of"),
     ("name: x\nsarsa:\n  values: [0.1, -1]\n", "sarsa.values"),
     ("name: x\nintegrator:\n  method: euler\n", "integrator.method"),
-    # MATLAB's ode45 defaults: their integration error is flagged by the audit, so training refuses them
-    ("name: x\nintegrator:\n  method: dopri5\n  rtol: 1.0e-3\n  atol: 1.0e-6\n", "integrator.rtol must be <= 1e-06"),
-    ("name: x\nintegrator:\n  method: dopri5\n  rtol: 1.0e-5\n", "integrator.rtol must be <= 1e-06"),
-    ("name: x\nintegrator:\n  method: dopri5\n  atol: 1.0e-6\n", "integrator.atol must be <= 1e-09"),
+    ("name: x\nintegrator:\n  method: dopri5\n  rtol: 1.0e-2\n", "integrator.rtol must lie in"),
+    ("name: x\nintegrator:\n  lyapunov_slack: -1.0e-5\n", "integrator.lyapunov_slack"),
     ("- just\n- a list\n", "mapping at the top level"),
     ("name: [unclosed\n", "not valid YAML"),
 ])

@@ -496,7 +496,9 @@ def test_a_partial_reset_audits_every_lane_it_returns(system, mode, dtype):
     # the lane the env stepped itself: its state and flags as handed in, the L of the state it holds,
     # and flagged outside if the step left the set (the step's own flag is about where it started)
     held = stepped["observation"][3:4].double()
-    assert torch.equal(out["observation"][3], stepped["observation"][3])
-    assert torch.equal(out["lyapunov"][3:4].double(), inner.lyapunov(held).unsqueeze(-1).to(dtype).double())
+    # (FAST is coarse: a lane its refinement cannot keep within L's allowance ends NaN, flagged)
+    torch.testing.assert_close(out["observation"][3], stepped["observation"][3], rtol=0, atol=0, equal_nan=True)
+    torch.testing.assert_close(out["lyapunov"][3:4].double(), inner.lyapunov(held).unsqueeze(-1).to(dtype).double(),
+                               rtol=0, atol=0, equal_nan=True)
     left = not bool(inner.in_certified_set(held, env.transform[0].tolerance).all())
     assert out["outside_certified_set"][3].item() == (stepped["outside_certified_set"][3].item() or left)

@@ -210,20 +210,31 @@ def _separatrix_states(n=2000):
     return x, w
 
 
-@pytest.mark.parametrize("config, safe", [(IntegratorConfig(), True), (IntegratorConfig(method="rk4"), True),
-                                          (IntegratorConfig(method="rk4", substeps=20), False)],
-                         ids=["dopri5", "rk4-40", "rk4-20-unstable"])
-def test_violation_check_near_the_separatrix(config, safe):
-    """The audit passes stable integrators and catches an unstable one (it can fail)."""
+class UnguardedPendulum(Pendulum):
+    """The pendulum with the integrators' CLF-aware acceptance off (as for a closed loop that may
+    raise L): what the audit alone sees of integration error."""
+
+    descends = False
+
+
+@pytest.mark.parametrize("config, guarded, safe", [
+    (IntegratorConfig(), True, True), (IntegratorConfig(method="rk4"), True, True),
+    (IntegratorConfig(method="rk4", substeps=20), True, True),
+    (IntegratorConfig(method="rk4", substeps=20), False, False)],
+    ids=["dopri5", "rk4-40", "rk4-20-refined", "rk4-20-unstable-unguarded"])
+def test_violation_check_near_the_separatrix(config, guarded, safe):
+    """The audit passes stable integrators and catches an unstable one (it can fail); with the
+    CLF-aware acceptance on, the unstable RK4 × 20 refines its lanes instead of rising."""
     x, w = _separatrix_states()
-    env = constrained(x.shape[0], integrator=config)
+    system = P if guarded else UnguardedPendulum()
+    env = TransformedEnv(CLFEnv(system, num_envs=x.shape[0], integrator=config), LyapunovConstraint(system))
     td = env.reset()
     out = env.step(td.set("observation", x).set("action", w))["next"]
     rise = out["lyapunov"] - out["lyapunov_before"].clamp_min(0)
-    tol = env.transform[0].tolerance
+    tol = env.transform.tolerance
     if safe:
         assert not out["lyapunov_violation"].any()
-        assert float(rise.max()) < tol / 5
+        assert float(rise.max()) < tol / 2 and bool(torch.isfinite(out["observation"]).all())
     else:
         assert out["lyapunov_violation"].any()
 

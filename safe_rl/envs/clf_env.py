@@ -18,6 +18,7 @@ from torchrl.envs import EnvBase
 from safe_rl.integration import Integrator
 from safe_rl.integration.integrator import IntegratorConfig
 from safe_rl.systems.base import ControlAffineSystem
+from safe_rl.transforms.lyapunov_constraint import sanitize_param
 
 log = logging.getLogger(__name__)
 
@@ -97,10 +98,11 @@ class CLFEnv(EnvBase):
     def _build_integrator(self, system: ControlAffineSystem) -> Integrator:
         cfg = self._integrator_config
         native = system.native_system() if cfg is not None and cfg.native else None
+        # a closed loop that descends by construction is integrated CLF-aware (safe_rl.integration.clf)
         return Integrator(system.closed_loop_prepared, system.goal_event, self.dt, cfg,
                           prepare=system.prepare_param, rhs_columns=system.closed_loop_columns,
                           event_columns=system.goal_event_columns, native=native, device=self.device,
-                          dtype=self.dtype)
+                          dtype=self.dtype, lyapunov=system.lyapunov if system.descends else None)
 
     def _feedback_integrator(self, system: ControlAffineSystem) -> Integrator:
         """The integrator of ``system``'s closed loop for a step handed it under :attr:`feedback_key`.
@@ -193,10 +195,10 @@ class CLFEnv(EnvBase):
                 "done": hit | truncated, "terminated": hit, "truncated": truncated}
 
     def clamp_param(self, w: torch.Tensor) -> torch.Tensor:
-        """Last line of defence: NaN to the fallback, everything else clamped into range."""
+        """Last line of defence: NaN to the fallback, everything else clamped into range (in the
+        env's dtype), by :func:`~safe_rl.transforms.sanitize_param`, the transform's own mapping."""
         s = self.system
-        w = torch.nan_to_num(w.to(self.dtype), nan=s.param_fallback, posinf=s.param_high, neginf=s.param_low)
-        return w.clamp(s.param_low, s.param_high)
+        return sanitize_param(w.to(self.dtype), s.param_low, s.param_high, s.param_fallback)[0]
 
     def _set_seed(self, seed: int | None) -> None:
         """Seed torch's global generator, which random actions (``rand_action``, ``rollout``

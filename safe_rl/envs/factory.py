@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from typing import Any, Literal
 
@@ -39,7 +40,9 @@ def make_env(system: str | ControlAffineSystem = "pendulum", num_envs: int = 1, 
         integrator: an ``IntegratorConfig`` or a dict of its fields.
         device: where every tensor lives.
         discrete_values: if given, the action is an index into these parameters.
-        tolerance: the constraint's allowed rise of ``L`` per step.
+        tolerance: the constraint's allowed rise of ``L`` per step. The integrators of a closed loop
+            that descends by construction keep ``L`` within the integrator's ``lyapunov_slack``
+            (half this tolerance unless set; never more), so integration error cannot pass the audit.
         max_steps: trial limit in decisions (default: the system's).
         action: ``"parameter"`` (the base controller's ``w``, safe by construction) or ``"torque"``.
         safety_filter: the CLF filter's ``α`` (torque actions only); ``None`` for no filter.
@@ -63,6 +66,14 @@ def make_env(system: str | ControlAffineSystem = "pendulum", num_envs: int = 1, 
         raise ValueError(f"system keyword arguments {sorted(system_kwargs)} need a system name, not an instance")
     if isinstance(integrator, dict):
         integrator = IntegratorConfig(**integrator)
+    integrator = dataclasses.replace(integrator or IntegratorConfig())  # (the caller's config is left alone)
+    if not tolerance >= 0:
+        raise ValueError(f"tolerance must be >= 0, got {tolerance!r}")
+    if integrator.lyapunov_slack is None:  # the integrators keep L within half the audit's tolerance
+        integrator.lyapunov_slack = 0.5 * float(tolerance)
+    elif not integrator.lyapunov_slack <= tolerance:
+        raise ValueError(f"integrator lyapunov_slack ({integrator.lyapunov_slack!r}) must not exceed the audit's "
+                         f"tolerance ({tolerance!r}): integration error could then pass the audit")
     if action not in ("parameter", "torque"):
         raise ValueError(f"action must be 'parameter' or 'torque', got {action!r}")
     if action == "torque":

@@ -11,6 +11,7 @@ from typing import Callable
 
 import torch
 
+from safe_rl.integration.clf import descent_allowance
 from safe_rl.integration.events import IntervalResult, detect_entry, first_crossing
 
 Rhs = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
@@ -40,6 +41,9 @@ MAX_ATTEMPTS = 1_000
 #: a tenth of the budget instead of all of it, while a lane that needs many attempts but advances
 #: runs to the full budget
 PACE_START = 10
+#: the step factor after a step rejected because ``L`` would leave its allowance (the error
+#: controller's factor if that is smaller)
+CLF_SHRINK = 0.5
 
 
 def behind_pace(t, spent, duration: float, max_attempts: int):
@@ -74,8 +78,8 @@ def dopri5_attempt(rhs: Rhs, event: Callable | None, rtol: float, atol: float, x
 
 def integrate_dopri5(rhs: Rhs, x0: torch.Tensor, w: torch.Tensor, duration: float, *,
                      event: Callable | None = None, rtol: float = 1e-6, atol: float = 1e-9,
-                     h0: torch.Tensor | None = None, max_attempts: int = MAX_ATTEMPTS,
-                     attempt_fn: Callable | None = None) -> IntervalResult:
+                     max_attempts: int = MAX_ATTEMPTS, attempt_fn: Callable | None = None,
+                     lyapunov: Callable | None = None, slack: float = 0.0) -> IntervalResult:
     """Integrate every lane of ``x0`` (``(N, n)``) over ``[0, duration]`` with ``w`` held.
 
     Args:
@@ -85,7 +89,6 @@ def integrate_dopri5(rhs: Rhs, x0: torch.Tensor, w: torch.Tensor, duration: floa
         duration: interval length in seconds.
         event: optional goal event ``(N, n) -> (N,)``, ``≤ 0`` inside the goal.
         rtol, atol: error tolerances (MATLAB's ode45 defaults are 1e-3 and 1e-6).
-        h0: optional first step size per lane ``(N, 1)``, e.g. ``next_h`` of the last interval.
         max_attempts: step attempts a lane may spend on the interval. A lane that cannot proceed
             ends NaN (the audit fails closed on it), lane by lane, never as a batch-wide error: one
             whose state or derivative is not finite at once; one whose next step would be no
@@ -93,15 +96,24 @@ def integrate_dopri5(rhs: Rhs, x0: torch.Tensor, w: torch.Tensor, duration: floa
             (:func:`behind_pace`: it crawls, as a state far outside every certified set does) or
             spends ``max_attempts``. The interval's cost is bounded whatever the state.
         attempt_fn: optional compiled ``functools.partial(dopri5_attempt, rhs, event, rtol, atol)``.
+        lyapunov: ``L(x) -> (N,)`` of a closed loop that descends by construction: a step is then
+            accepted only if its end state (or goal entry) lies within
+            :func:`~safe_rl.integration.clf.descent_allowance` of the lane's ``L`` at the interval's
+            start with this ``slack``; otherwise it is rejected and shrunk (by :data:`CLF_SHRINK` at
+            least). A lane whose ``L`` at the start is not finite ends NaN at once.
     """
     t = torch.zeros(x0.shape[0], 1, dtype=x0.dtype, device=x0.device)
-    h = torch.full_like(t, duration / 4) if h0 is None else h0.clone()
+    h = torch.full_like(t, duration / 4)
     x = x0
     k1 = rhs(x, w)
     g0 = event(x).unsqueeze(-1) if event is not None else None
     # a lane whose state or derivative is not finite cannot be integrated by any step size: its end
     # state is NaN at once (the audit fails closed on it) instead of attempts until max_attempts
     finite = (torch.isfinite(x).all(-1, keepdim=True) & torch.isfinite(k1).all(-1, keepdim=True))
+    l_start = None
+    if lyapunov is not None:
+        l_start = lyapunov(x).unsqueeze(-1)
+        finite = finite & torch.isfinite(l_start)
     active = finite.clone()
     x = torch.where(finite, x, torch.full_like(x, float("nan")))
     hit = torch.zeros_like(active)
@@ -115,11 +127,21 @@ def integrate_dopri5(rhs: Rhs, x0: torch.Tensor, w: torch.Tensor, duration: floa
         h_try = torch.minimum(h, duration - t).clamp_min(MIN_STEP)
         x_new, k7, err, inside = fn(x, k1, w, h_try, g0)
         accept = active & (err <= 1.0)
-        new = accept & inside
-        if bool(new.any()):  # refine only in the rare steps that enter the goal
+        enter = accept & inside
+        x_end, t_end = x_new, t + h_try  # where an accepted step leaves the lane
+        if bool(enter.any()):  # locate the entry only in the rare steps that enter the goal
             _, s_hit, x_at = first_crossing(event, x, k1, x_new, k7, h_try, g0)
-            x_hit = torch.where(new, x_at, x_hit)
-            t_hit = torch.where(new, t + s_hit * h_try, t_hit)
+            x_end = torch.where(enter, x_at, x_new)
+            t_end = torch.where(enter, t + s_hit * h_try, t_end)
+        clf_reject = None
+        if lyapunov is not None:  # L must stay within its allowance, or the step is rejected
+            within = lyapunov(x_end).unsqueeze(-1) <= descent_allowance(l_start, slack, t_end, duration)
+            clf_reject = accept & ~within
+            accept = accept & within
+        new = accept & inside
+        if bool(new.any()):
+            x_hit = torch.where(new, x_end, x_hit)
+            t_hit = torch.where(new, t_end, t_hit)
             hit = hit | new
         x = torch.where(accept, x_new, x)
         k1 = torch.where(accept, k7, k1)
@@ -129,6 +151,8 @@ def integrate_dopri5(rhs: Rhs, x0: torch.Tensor, w: torch.Tensor, duration: floa
         # a non-finite error shrinks the step the most (it is a rejection like any other)
         err = torch.where(torch.isnan(err), torch.full_like(err, float("inf")), err)
         factor = (SAFETY * err.clamp_min(1e-10).pow(-0.2)).clamp(MIN_FACTOR, MAX_FACTOR)
+        if clf_reject is not None:
+            factor = torch.where(clf_reject, factor.clamp_max(CLF_SHRINK), factor)
         h = torch.where(active, h_try * factor, h)
         active = active & ~hit & (t < duration * (1 - 1e-12))
         # cannot proceed: the controller asks for a step no larger than the smallest one, or the
@@ -138,5 +162,4 @@ def integrate_dopri5(rhs: Rhs, x0: torch.Tensor, w: torch.Tensor, duration: floa
             x = torch.where(stuck, torch.full_like(x, float("nan")), x)
             active = active & ~stuck
     x = torch.where(hit, x_hit, x)
-    return IntervalResult(x=x, hit=hit.squeeze(-1), hit_time=t_hit.squeeze(-1), attempts=attempts,
-                          next_h=h)
+    return IntervalResult(x=x, hit=hit.squeeze(-1), hit_time=t_hit.squeeze(-1), attempts=attempts)

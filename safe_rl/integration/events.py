@@ -27,7 +27,6 @@ class IntervalResult:
     hit: torch.Tensor  # (N,) bool: entered the goal inside the interval
     hit_time: torch.Tensor  # (N,) entry time from the interval start (duration if no hit)
     attempts: int  # number of (batched) step attempts, for cost reporting
-    next_h: torch.Tensor | None = None  # (N, 1) step-size suggestion for the next interval
 
 
 def hermite(x0, f0, x1, f1, h, s):

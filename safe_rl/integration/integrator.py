@@ -9,10 +9,12 @@ from typing import Callable, Literal
 
 import torch
 
+from safe_rl.integration.clf import DEFAULT_SLACK
 from safe_rl.integration.dopri5 import dopri5_attempt, integrate_dopri5
 from safe_rl.integration.events import IntervalResult
 from safe_rl.integration.native import NativeDopri5, NativeRK4, NativeSystem, NativeUnavailable
-from safe_rl.integration.rk4 import as_columns, event_as_columns, integrate_rk4, rk4_chunk, rk4_refine
+from safe_rl.integration.rk4 import (as_columns, check_substeps, event_as_columns, integrate_rk4, rk4_chunk,
+                                    rk4_refine)
 
 log = logging.getLogger(__name__)
 
@@ -27,8 +29,6 @@ COMPILE_OPTIONS = {"max_fusion_size": 4096}
 
 #: the tolerances dopri5 accepts: up to MATLAB ode45's default rtol (1e-3), down to a few ulps
 TOLERANCE_RANGE = {"rtol": (1e-12, 1e-3), "atol": (1e-15, 1e-3)}
-#: RK4 substeps per decision interval (40 is the pendulum's; 10⁴ is already 250 times as much work)
-MAX_SUBSTEPS = 10_000
 
 
 @dataclass
@@ -46,10 +46,15 @@ class IntegratorConfig:
     atol: float = 1e-9
     substeps: int = 40  # rk4 only
     chunk: int = 5  # rk4 only: unrolled steps per (compiled) call
-    compile: bool = False  # torch.compile the inner step (first call compiles, ~10–40 s)
+    compile: bool = False  # torch.compile the inner step (the first call compiles: docs/speed.md)
     #: run each interval as one C loop (RK4, or the adaptive Dormand-Prince) when the system supplies
     #: its closed loop in C (``system.native_system()``, CPU, float64); otherwise the torch path above
     native: bool = False
+    #: how far ``L`` may rise over an interval of a closed loop that descends by construction
+    #: before a step is refused (:mod:`safe_rl.integration.clf`): must stay below the audit's
+    #: tolerance. ``None``: half the audit's tolerance under ``make_env``
+    #: (:data:`~safe_rl.integration.clf.DEFAULT_SLACK` for an env built directly)
+    lyapunov_slack: float | None = None
 
     def validate(self) -> None:
         """Raise ``ValueError`` naming the first bad field."""
@@ -60,10 +65,11 @@ class IntegratorConfig:
             if not low <= value <= high:  # (False for NaN too)
                 raise ValueError(f"{name} must lie in [{low:g}, {high:g}] (looser tolerances let integration error "
                                  f"pass the audit's; tighter ones never finish), got {value!r}")
-        if not 1 <= self.substeps <= MAX_SUBSTEPS:
-            raise ValueError(f"substeps must lie in [1, {MAX_SUBSTEPS}], got {self.substeps!r}")
-        if self.substeps < 1 or self.chunk < 1 or self.substeps % self.chunk:
-            raise ValueError(f"substeps ({self.substeps}) must be a positive multiple of chunk ({self.chunk})")
+        check_substeps(self.substeps, self.chunk)
+        slack = self.lyapunov_slack
+        if slack is not None and (isinstance(slack, bool) or not isinstance(slack, (int, float))
+                                  or not 0 <= slack < 1):
+            raise ValueError(f"lyapunov_slack must be a number in [0, 1) (below the audit's tolerance), got {slack!r}")
 
 
 def _describe(c: IntegratorConfig) -> str:
@@ -96,7 +102,7 @@ class Integrator:
                  config: IntegratorConfig | None = None, prepare: Callable | None = None, *,
                  rhs_columns: Callable | None = None, event_columns: Callable | None = None,
                  native: NativeSystem | None = None, device: torch.device | str = "cpu",
-                 dtype: torch.dtype = torch.float64) -> None:
+                 dtype: torch.dtype = torch.float64, lyapunov: Callable | None = None) -> None:
         self.config = config or IntegratorConfig()
         self.config.validate()
         if not duration > 0:
@@ -104,6 +110,11 @@ class Integrator:
         self.rhs, self.event, self.duration = rhs, event, float(duration)
         self.prepare = prepare  # per-interval precomputation of the held parameter
         c = self.config
+        #: ``L`` of a closed loop that descends by construction, and how far it may rise in an
+        #: interval (:mod:`safe_rl.integration.clf`); ``None``: no CLF-aware acceptance
+        self.lyapunov = lyapunov
+        self.slack = None if lyapunov is None else float(DEFAULT_SLACK if c.lyapunov_slack is None
+                                                          else c.lyapunov_slack)
         self._refine = None
         if c.method == "rk4":  # rk4 runs on state columns (see safe_rl.integration.rk4)
             self.rhs = rhs_columns or as_columns(rhs)
@@ -139,12 +150,12 @@ class Integrator:
             return None, f"the native kernel runs on the CPU in float64, not {torch.device(device).type}/{dtype}"
         try:
             if c.method == "rk4":
-                return NativeRK4(native, self.duration, c.substeps), None
-            return NativeDopri5(native, self.duration, rtol=c.rtol, atol=c.atol), None
+                return NativeRK4(native, self.duration, c.substeps, slack=self.slack), None
+            return NativeDopri5(native, self.duration, rtol=c.rtol, atol=c.atol, slack=self.slack), None
         except NativeUnavailable as err:
             return None, f"it is unavailable ({err})"
 
-    def __call__(self, x: torch.Tensor, w: torch.Tensor, h0: torch.Tensor | None = None) -> IntervalResult:
+    def __call__(self, x: torch.Tensor, w: torch.Tensor) -> IntervalResult:
         """Integrate one interval from ``x`` (``(N, n)``) with ``w`` (``(N, p)``) held.
 
         With ``prepare``, ``rhs`` receives ``prepare(w)`` instead of ``w``. For ``rk4`` a
@@ -154,18 +165,19 @@ class Integrator:
         """
         if self.prepare is not None:
             w = self.prepare(w)
-        if self.native is not None and h0 is None:  # (inside torch.compile: one custom-operator node)
+        if self.native is not None:  # (inside torch.compile: one custom-operator node)
             return self.native(x, w)
-        return self._torch_interval(x, w, h0)
+        return self._torch_interval(x, w)
 
     @torch.compiler.disable
-    def _torch_interval(self, x: torch.Tensor, w: torch.Tensor, h0: torch.Tensor | None) -> IntervalResult:
+    def _torch_interval(self, x: torch.Tensor, w: torch.Tensor) -> IntervalResult:
         """The torch RK4 or dopri5 interval. A compiled training step does not trace it: the
         interval runs as configured (its own compiled chunks, or eagerly) between the step's
         graphs, rather than as thousands of traced nodes (minutes of compilation)."""
         c = self.config
         if c.method == "rk4":
             return integrate_rk4(self.rhs, x, w, self.duration, event=self.event, substeps=c.substeps,
-                                 chunk=c.chunk, chunk_fn=self._step, refine_fn=self._refine, columns=True)
+                                 chunk=c.chunk, chunk_fn=self._step, refine_fn=self._refine, columns=True,
+                                 lyapunov=self.lyapunov, slack=self.slack or 0.0)
         return integrate_dopri5(self.rhs, x, w, self.duration, event=self.event, rtol=c.rtol,
-                                atol=c.atol, h0=h0, attempt_fn=self._step)
+                                atol=c.atol, attempt_fn=self._step, lyapunov=self.lyapunov, slack=self.slack or 0.0)

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import torch
 
-from safe_rl.integration import dopri5
+from safe_rl.integration import dopri5, rk4
 from safe_rl.integration.dopri5 import MAX_ATTEMPTS
 from safe_rl.integration.events import IntervalResult
 from safe_rl.integration.native_cache import NativeUnavailable, build  # noqa: F401  (NativeUnavailable: public here)
@@ -36,8 +36,9 @@ DOPRI5_SOURCE = Path(__file__).with_name("native") / "dopri5_interval.c"
 class NativeSystem:
     """A system's closed loop in C, for :class:`NativeRK4` and :class:`NativeDopri5`.
 
-    ``source`` defines ``STATE_DIM``, ``PREP_DIM``, ``rhs(c, x, q, dx)`` and ``event(c, x)``
-    (see ``native/rk4_interval.c``); ``constants`` are passed as ``c``. ``q`` is the lane's
+    ``source`` defines ``STATE_DIM``, ``PREP_DIM``, ``rhs(c, x, q, dx)``, ``event(c, x)`` and
+    ``lyapunov(c, x)`` (the system's ``L``, for the CLF-aware acceptance; see
+    ``native/rk4_interval.c``); ``constants`` are passed as ``c``. ``q`` is the lane's
     ``system.prepare_param(w)`` (``PREP_DIM`` columns).
     """
 
@@ -52,26 +53,29 @@ def _declare(dll: ctypes.CDLL) -> ctypes.CDLL:
     fn = dll.safe_rl_rk4_interval
     fn.restype = None
     fn.argtypes = [ctypes.c_int64, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_double,
-                   ctypes.c_int64, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p]
+                   ctypes.c_int64, ctypes.c_int64, ctypes.c_double, ctypes.c_void_p, ctypes.c_void_p,
+                   ctypes.c_void_p]
     fn = dll.safe_rl_dopri5_interval
     fn.restype = ctypes.c_int64
     fn.argtypes = [ctypes.c_int64, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_double,
-                   ctypes.c_double, ctypes.c_double, ctypes.c_int64, ctypes.c_void_p, ctypes.c_void_p,
-                   ctypes.c_void_p, ctypes.c_void_p]
+                   ctypes.c_double, ctypes.c_double, ctypes.c_int64, ctypes.c_int64, ctypes.c_double,
+                   ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p]
     return dll
 
 
 def controller_defines() -> str:
-    """The step controller's constants of :mod:`~safe_rl.integration.dopri5` as C ``#define`` lines
-    (``repr`` of a float reads back as the same double in C), so the kernel has no copy of them."""
-    values = {"DP_SAFETY": dopri5.SAFETY, "DP_MIN_FACTOR": dopri5.MIN_FACTOR, "DP_MAX_FACTOR": dopri5.MAX_FACTOR,
-              "DP_MIN_STEP": dopri5.MIN_STEP, "DP_PACE_START": float(dopri5.PACE_START)}
+    """The step controllers' constants of :mod:`~safe_rl.integration.dopri5` and
+    :mod:`~safe_rl.integration.rk4` as C ``#define`` lines (``repr`` of a float reads back as the
+    same double in C), so the kernels have no copy of them."""
+    values = {"RK4_REFINEMENTS": float(rk4.REFINEMENTS), "DP_SAFETY": dopri5.SAFETY, "DP_MIN_FACTOR": dopri5.MIN_FACTOR, "DP_MAX_FACTOR": dopri5.MAX_FACTOR,
+              "DP_MIN_STEP": dopri5.MIN_STEP, "DP_PACE_START": float(dopri5.PACE_START),
+              "DP_CLF_SHRINK": dopri5.CLF_SHRINK}
     return "\n".join(f"#define {name} {float(value)!r}" for name, value in values.items())
 
 
 def kernel_source(system: NativeSystem) -> str:
     """What :func:`kernels` compiles: the system's C closed loop and both interval kernels."""
-    return "\n".join((system.source, KERNEL_SOURCE.read_text(), controller_defines(), DOPRI5_SOURCE.read_text()))
+    return "\n".join((system.source, controller_defines(), KERNEL_SOURCE.read_text(), DOPRI5_SOURCE.read_text()))
 
 
 def kernels(system: NativeSystem) -> ctypes.CDLL:
@@ -86,6 +90,9 @@ class NativeRK4:
         system: the closed loop in C.
         duration: the interval, seconds.
         substeps: RK4 steps per interval.
+        slack: with a value, the CLF-aware refinement of
+            :func:`~safe_rl.integration.rk4.integrate_rk4` (its ``lyapunov``/``slack``) on the
+            system's C ``lyapunov``; ``None``: off.
 
     Raises:
         NativeUnavailable: if the kernel cannot be built here.
@@ -101,15 +108,15 @@ class NativeRK4:
         torch.Size([3, 2])
     """
 
-    def __init__(self, system: NativeSystem, duration: float, substeps: int) -> None:
-        if substeps < 1:
-            raise ValueError(f"substeps must be >= 1, got {substeps!r}")
+    def __init__(self, system: NativeSystem, duration: float, substeps: int, *, slack: float | None = None) -> None:
+        rk4.check_substeps(substeps)
         self.system = system
         self.duration = float(duration)
         self.substeps = int(substeps)
+        self.slack = None if slack is None else float(slack)
         self._fn = kernels(system).safe_rl_rk4_interval
         self._constants = torch.tensor(system.constants, dtype=torch.float64)
-        self.handle = _register(self, (self.duration, self.substeps))
+        self.handle = _register(self, (self.duration, self.substeps, self.slack))
 
     def __call__(self, x: torch.Tensor, prepared: torch.Tensor) -> IntervalResult:
         """Integrate every lane of ``x`` (``(N, n)``, float64, CPU) with ``prepared`` held.
@@ -122,8 +129,9 @@ class NativeRK4:
     def run(self, x: torch.Tensor, prepared: torch.Tensor):
         """The C loop itself: ``(x_out, hit, hit_time)`` for float64 CPU inputs."""
         x, q, (x_out, hit, hit_time) = x.contiguous(), prepared.contiguous(), _outputs(x)
+        use_clf, slack = (0, 0.0) if self.slack is None else (1, self.slack)
         self._fn(x.shape[0], x.data_ptr(), q.data_ptr(), self._constants.data_ptr(), self.duration, self.substeps,
-                 x_out.data_ptr(), hit.data_ptr(), hit_time.data_ptr())
+                 use_clf, slack, x_out.data_ptr(), hit.data_ptr(), hit_time.data_ptr())
         return x_out, hit, hit_time
 
 
@@ -141,6 +149,8 @@ class NativeDopri5:
         rtol, atol: the error tolerances.
         max_attempts: step attempts per lane; a lane that spends them, or cannot proceed at all,
             ends NaN (the rules of :func:`~safe_rl.integration.dopri5.integrate_dopri5`).
+        slack: with a value, the CLF-aware acceptance of ``integrate_dopri5`` (its
+            ``lyapunov``/``slack``) on the system's C ``lyapunov``; ``None``: off.
 
     Raises:
         NativeUnavailable: if the kernel cannot be built here.
@@ -157,15 +167,16 @@ class NativeDopri5:
     """
 
     def __init__(self, system: NativeSystem, duration: float, *, rtol: float, atol: float,
-                 max_attempts: int = MAX_ATTEMPTS) -> None:
+                 max_attempts: int = MAX_ATTEMPTS, slack: float | None = None) -> None:
         self.system = system
         self.duration, self.rtol, self.atol = float(duration), float(rtol), float(atol)
         self.max_attempts = int(max_attempts)
+        self.slack = None if slack is None else float(slack)
         self._fn = kernels(system).safe_rl_dopri5_interval
         self._constants = torch.tensor(system.constants, dtype=torch.float64)
         self._attempts = (ctypes.c_int64 * 2)()  # the slowest lane's attempts, and the sum over lanes
         self._lanes = 1
-        self.handle = _register(self, (self.duration, self.rtol, self.atol, self.max_attempts))
+        self.handle = _register(self, (self.duration, self.rtol, self.atol, self.max_attempts, self.slack))
 
     def __call__(self, x: torch.Tensor, prepared: torch.Tensor) -> IntervalResult:
         """Integrate every lane of ``x`` (``(N, n)``, float64, CPU) with ``prepared`` held."""
@@ -175,9 +186,10 @@ class NativeDopri5:
         """The C loop itself: ``(x_out, hit, hit_time)``; a lane that cannot proceed ends NaN."""
         x, q, (x_out, hit, hit_time) = x.contiguous(), prepared.contiguous(), _outputs(x)
         n = x.shape[0]
+        use_clf, slack = (0, 0.0) if self.slack is None else (1, self.slack)
         status = self._fn(n, x.data_ptr(), q.data_ptr(), self._constants.data_ptr(), self.duration, self.rtol,
-                          self.atol, self.max_attempts, x_out.data_ptr(), hit.data_ptr(), hit_time.data_ptr(),
-                          self._attempts)
+                          self.atol, self.max_attempts, use_clf, slack, x_out.data_ptr(), hit.data_ptr(),
+                          hit_time.data_ptr(), self._attempts)
         self._lanes = max(n, 1)
         if status != 0:
             raise RuntimeError(f"the native dopri5 kernel returned status {status}")

@@ -15,11 +15,19 @@ from typing import Callable
 
 import torch
 
+from safe_rl.integration.clf import descent_allowance
 from safe_rl.integration.events import IntervalResult, detect_entry, first_crossing
 
 Columns = tuple[torch.Tensor, ...]  # one (N, 1) tensor per state dimension
 ColumnRhs = Callable[[Columns, torch.Tensor], Columns]
 ColumnEvent = Callable[[Columns], torch.Tensor]  # (N,) ≤ 0 inside the goal
+
+#: RK4 substeps per decision interval (40 is the pendulum's; 10⁴ is already 250 times as much work)
+MAX_SUBSTEPS = 10_000
+
+#: a lane whose interval leaves ``L``'s allowance is integrated again with twice the substeps, up to
+#: this many times (then it ends NaN): refinement only where the fixed step is too coarse
+REFINEMENTS = 4
 
 
 def as_columns(rhs: Callable[[torch.Tensor, torch.Tensor], torch.Tensor]) -> ColumnRhs:
@@ -34,6 +42,15 @@ def as_columns(rhs: Callable[[torch.Tensor, torch.Tensor], torch.Tensor]) -> Col
 def event_as_columns(event: Callable[[torch.Tensor], torch.Tensor]) -> ColumnEvent:
     """Adapt ``event(x (N, n)) -> (N,)`` to the column form."""
     return lambda cols: event(torch.cat(cols, -1))
+
+
+def check_substeps(substeps: int, chunk: int | None = None) -> None:
+    """Raise ``ValueError`` unless ``substeps`` is an integer in ``[1, MAX_SUBSTEPS]`` (and a positive
+    multiple of ``chunk``, if given): the one rule for RK4's step count."""
+    if isinstance(substeps, bool) or not isinstance(substeps, int) or not 1 <= substeps <= MAX_SUBSTEPS:
+        raise ValueError(f"substeps must be an integer in [1, {MAX_SUBSTEPS}], got {substeps!r}")
+    if chunk is not None and (isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1 or substeps % chunk):
+        raise ValueError(f"substeps ({substeps}) must be a positive multiple of chunk ({chunk!r})")
 
 
 def _axpy(x: Columns, a: float, k: Columns) -> Columns:
@@ -89,7 +106,7 @@ def rk4_refine(event: ColumnEvent, h: float, duration: float, x: Columns, hit, s
 def integrate_rk4(rhs: ColumnRhs | Callable, x0: torch.Tensor, w: torch.Tensor, duration: float, *,
                   event: Callable | None = None, substeps: int = 40, chunk: int = 5,
                   chunk_fn: Callable | None = None, refine_fn: Callable | None = None,
-                  columns: bool = False) -> IntervalResult:
+                  columns: bool = False, lyapunov: Callable | None = None, slack: float = 0.0) -> IntervalResult:
     """Integrate every lane of ``x0`` (``(N, n)``) over ``[0, duration]`` with ``w`` held.
 
     ``rhs`` and ``event`` take ``(N, n)`` tensors, or columns when ``columns=True``.
@@ -97,12 +114,45 @@ def integrate_rk4(rhs: ColumnRhs | Callable, x0: torch.Tensor, w: torch.Tensor, 
     (with ``h = duration / substeps`` and ``chunk``) and :func:`rk4_refine`; the refinement
     runs only in intervals where a lane entered the goal. A lane stops at its goal entry (its state is the one at the
     located crossing).
+
+    ``lyapunov``: ``L(x) -> (N,)`` (on ``(N, n)`` tensors) of a closed loop that descends by
+    construction. A lane whose end state (or goal entry) is not within
+    :func:`~safe_rl.integration.clf.descent_allowance` of its ``L`` at the start with this
+    ``slack`` is integrated again with twice the substeps, up to :data:`REFINEMENTS` times, and
+    ends NaN (no hit) if it still is not.
     """
-    if substeps < 1 or chunk < 1 or substeps % chunk:
-        raise ValueError(f"substeps ({substeps}) must be a positive multiple of chunk ({chunk})")
+    check_substeps(substeps, chunk)
     if not columns:
         rhs = as_columns(rhs)
         event = event_as_columns(event) if event is not None else None
+    x, hit, hit_time = _rk4_pass(rhs, event, x0, w, duration, substeps, chunk, chunk_fn, refine_fn)
+    if lyapunov is not None:
+        l_start = lyapunov(x0)
+
+        def outside(x_end, elapsed):  # NaN counts as outside
+            return ~(lyapunov(x_end) <= descent_allowance(l_start, slack, elapsed, duration))
+
+        over = outside(x, hit_time)
+        for refinement in range(1, REFINEMENTS + 1):
+            if not bool(over.any()):
+                break
+            idx = over.nonzero().squeeze(-1)
+            x_r, hit_r, time_r = _rk4_pass(rhs, event, x0[idx], w[idx], duration, substeps << refinement, chunk,
+                                           None, None)  # (the compiled chunks are for the first pass's step)
+            x, hit, hit_time = x.index_copy(0, idx, x_r), hit.index_copy(0, idx, hit_r), \
+                hit_time.index_copy(0, idx, time_r)
+            over = outside(x, hit_time)
+        if bool(over.any()):  # no refinement keeps L within its allowance: the lane ends, flagged
+            x = torch.where(over.unsqueeze(-1), torch.full_like(x, float("nan")), x)
+            hit = hit & ~over
+            hit_time = torch.where(over, torch.full_like(hit_time, duration), hit_time)
+    return IntervalResult(x=x, hit=hit, hit_time=hit_time, attempts=substeps)
+
+
+def _rk4_pass(rhs: ColumnRhs, event: ColumnEvent | None, x0: torch.Tensor, w: torch.Tensor, duration: float,
+              substeps: int, chunk: int, chunk_fn: Callable | None, refine_fn: Callable | None
+              ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """One RK4 pass of ``substeps`` over the interval: ``(x (N, n), hit (N,), hit_time (N,))``."""
     h = duration / substeps
     # Inputs shaped like the chunks' own outputs (contiguous, no aliasing): otherwise the first
     # chunk of every interval is a compiled graph of its own (one more cold compile)
@@ -120,5 +170,4 @@ def integrate_rk4(rhs: ColumnRhs | Callable, x0: torch.Tensor, w: torch.Tensor, 
     if event is not None and (torch.compiler.is_compiling() or bool(hit.any())):
         refine = refine_fn or (lambda *a: rk4_refine(event, h, duration, *a))
         x, hit_time = refine(x, hit, *seg)
-    return IntervalResult(x=torch.cat(x, -1), hit=hit.squeeze(-1), hit_time=hit_time.squeeze(-1),
-                          attempts=substeps)
+    return torch.cat(x, -1), hit.squeeze(-1), hit_time.squeeze(-1)

@@ -26,6 +26,22 @@ from safe_rl.periodic import wrap_periodic
 _FLUSH = 700.0
 
 
+def check_grid_options(width_scale: float, periodic_offset: float) -> None:
+    """The one check of the grid's shape options: ``width_scale > 0`` (finite) and
+    ``periodic_offset ∈ [0, 1)``; ``ValueError`` naming the first that is not.
+
+    Examples:
+        >>> check_grid_options(1.0, 1.0)
+        Traceback (most recent call last):
+        ...
+        ValueError: periodic_offset must lie in [0, 1), got 1.0
+    """
+    if not 0 < width_scale < math.inf:
+        raise ValueError(f"width_scale must be a finite number > 0, got {width_scale!r}")
+    if not 0.0 <= periodic_offset < 1.0:
+        raise ValueError(f"periodic_offset must lie in [0, 1), got {periodic_offset!r}")
+
+
 class RBFNetwork(nn.Module):
     """A grid of Gaussian units with a linear read-out.
 
@@ -69,12 +85,9 @@ class RBFNetwork(nn.Module):
             raise ValueError(f"num_centers must be positive integers, got {list(num_centers)}")
         if any(not h > l for l, h in zip(low, high)):
             raise ValueError(f"high must exceed low in every dimension, got low={list(low)}, high={list(high)}")
-        if not width_scale > 0:
-            raise ValueError(f"width_scale must be > 0, got {width_scale!r}")
+        check_grid_options(width_scale, periodic_offset)
         if num_outputs < 1:
             raise ValueError(f"num_outputs must be >= 1, got {num_outputs!r}")
-        if not 0.0 <= periodic_offset < 1.0:
-            raise ValueError(f"periodic_offset must lie in [0, 1), got {periodic_offset!r}")
         if num_lanes is not None and num_lanes < 1:
             raise ValueError(f"num_lanes must be >= 1, got {num_lanes!r}")
         self.num_centers = [int(n) for n in num_centers]

@@ -19,6 +19,19 @@ from torchrl.objectives import LossModule
 from safe_rl.modules.rbf import RBFNetwork
 
 
+def check_discount(gamma: float) -> None:
+    """The one check of a discount factor: ``γ ∈ [0, 1]`` (``ValueError`` naming it otherwise).
+
+    Examples:
+        >>> check_discount(1.5)
+        Traceback (most recent call last):
+        ...
+        ValueError: gamma must lie in [0, 1], got 1.5
+    """
+    if not 0 <= gamma <= 1:
+        raise ValueError(f"gamma must lie in [0, 1], got {gamma!r}")
+
+
 class TD0Loss(LossModule):
     """What CACLA and SARSA share: a checked discount, a reduction, no value estimator,
     ``in_keys`` from the current keys, and ``functional = False`` (as for TorchRL's
@@ -26,8 +39,7 @@ class TD0Loss(LossModule):
     docstrings say why)."""
 
     def __init__(self, *, gamma: float, reduction: str) -> None:
-        if not 0 <= gamma <= 1:
-            raise ValueError(f"gamma must lie in [0, 1], got {gamma!r}")
+        check_discount(gamma)
         reduce(torch.zeros(1), reduction)  # validates the name
         super().__init__()
         self.gamma = float(gamma)

@@ -20,7 +20,8 @@ def table_rows(configs: list[ExperimentConfig], records: dict[str, TrialRecords]
         rows.append({"experiment": c.name, "runs": s["runs"], "mean": s["mean"], "std": s["std"], "min": s["min"],
                      "max": s["max"], "paper": c.paper_end_time, "violations": s["violations"],
                      "corrections": s["corrections"], "truncated_last": s["truncated_last"],
-                     "truncated_all": s["truncated_all"], "lane_steps": s["steps"]})
+                     "truncated_all": s["truncated_all"], "lane_steps": s["steps"],
+                     "trials": int(records[c.name].end_time.shape[1])})
     return rows
 
 
@@ -34,7 +35,9 @@ def write_table(rows: list[dict], baselines: list[tuple[str, float]], out_dir: P
         for r in rows:
             w.writerow([r["experiment"], r["runs"], f"{r['mean']:.4f}", f"{r['std']:.4f}", f"{r['min']:.4f}",
                         f"{r['max']:.4f}", "" if r["paper"] is None else f"{r['paper']:.2f}", r["violations"]])
-    lines = ["| experiment | runs | trial-1000 end-time, mean ± std (s) | min | max | paper (s) | ours / paper |"
+    trials = {r["trials"] for r in rows}
+    last = f"trial-{trials.pop()}" if len(trials) == 1 else "last-trial"  # the trial the statistics are of
+    lines = [f"| experiment | runs | {last} end-time, mean ± std (s) | min | max | paper (s) | ours / paper |"
              " violations | corrections | truncated (all trials) |",
              "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in rows:

@@ -34,13 +34,12 @@ def experiment_paths(out_dir: Path, name: str) -> tuple[Path, Path]:
 
 
 def write_records(out_dir: Path, results: list[MemberResult]) -> None:
-    """Each experiment's ``records.npz`` (written whole, then renamed into place)."""
+    """Each experiment's ``records.npz`` (:meth:`~safe_rl.training.records.TrialRecords.save_npz`:
+    written whole)."""
     for r in results:
         path, _ = experiment_paths(out_dir, r.config.name)
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.stem + ".tmp.npz")
-        r.records.save_npz(tmp)
-        os.replace(tmp, path)
+        r.records.save_npz(path)
 
 
 def timing(r: MemberResult) -> dict:

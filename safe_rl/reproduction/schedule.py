@@ -6,8 +6,8 @@ groups into workers. :func:`plan` searches every partition of the experiments in
 lane-compatible groups (:mod:`safe_rl.training.lane_groups`) and every assignment of the
 groups to workers, and returns the one with the smallest predicted makespan under
 :func:`group_cost`. The prediction uses each experiment's ``paper_end_time`` (the paper's
-trial-1000 end-time) as a proxy for its steps per trial; suites without it are scheduled as
-if all experiments were equally long.
+end-time of its last trial) as a proxy for its steps per trial; suites without it are scheduled
+as if all experiments were equally long.
 """
 
 from __future__ import annotations
@@ -19,7 +19,8 @@ from safe_rl.training.config import ExperimentConfig
 from safe_rl.training.lane_groups import group_configs, lane_key
 
 #: the cost of one more lane in a step, relative to the step's fixed cost: the slope over the
-#: intercept of the compiled step's time against its lane count (one process, one thread)
+#: intercept of the compiled step's time against its lane count (one process, one thread), as
+#: ``python benchmarks/step_breakdown.py`` measures a step at two lane counts
 LANE_COST = 0.076
 
 

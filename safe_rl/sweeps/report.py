@@ -53,23 +53,32 @@ def _cell(value) -> str:
     return str(value)
 
 
+def has_paper(rows: list[dict]) -> bool:
+    """Whether any point's experiment names the paper's end-time (``paper_end_time``): only then do
+    the summaries carry the paper's columns (a system of your own has no paper)."""
+    return any(r["paper"] is not None for r in rows)
+
+
 def write_summary(rows: list[dict], swept: list[str], out_dir: Path) -> None:
-    """``summary.csv`` (every column, full precision) and ``summary.md`` (rounded)."""
+    """``summary.csv`` (every column, full precision) and ``summary.md`` (rounded); the paper's value
+    and the ratio to it only where some experiment names one (:func:`has_paper`)."""
+    paper = has_paper(rows)
+    columns = [c for c in COLUMNS[2:] if paper or c != "paper"]
     with open(out_dir / "summary.csv", "w", newline="") as fh:
         w = csv.writer(fh)
-        w.writerow(["point", "base", *swept, *COLUMNS[2:]])
+        w.writerow(["point", "base", *swept, *columns])
         for r in rows:
             w.writerow([r["point"], r["base"], *[r["values"].get(k) for k in swept],
-                        *["" if r[c] is None else r[c] for c in COLUMNS[2:]]])
+                        *["" if r[c] is None else r[c] for c in columns]])
     head = ["point", "base", *swept, "trial-last end-time (s)", "min", "max", "mean over all trials",
-            "paper (s)", "ours / paper", "violations", "corrections"]
+            *(["paper (s)", "ours / paper"] if paper else []), "violations", "corrections"]
     lines = ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
     for r in rows:
         last = "–" if r["mean"] is None else f"{r['mean']:.2f} ± {r['std']:.2f}"
         ratio = "–" if r["paper"] is None or r["mean"] is None else f"{r['mean'] / r['paper']:.3f}"
         cells = [r["point"], r["base"], *[_cell(r["values"].get(k)) for k in swept], last, _cell(r["min"]),
-                 _cell(r["max"]), _cell(r["auc_mean"]), _cell(r["paper"]), ratio, str(r["violations"]),
-                 str(r["corrections"])]
+                 _cell(r["max"]), _cell(r["auc_mean"]), *([_cell(r["paper"]), ratio] if paper else []),
+                 str(r["violations"]), str(r["corrections"])]
         lines.append("| " + " | ".join(cells) + " |")
     (out_dir / "summary.md").write_text("\n".join(lines) + "\n")
 

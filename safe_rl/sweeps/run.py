@@ -23,7 +23,7 @@ import logging
 import os
 from pathlib import Path
 
-from safe_rl.files import read_regular_file
+from safe_rl.files import read_regular_file, write_atomically
 from safe_rl.reproduction.engine import MemberResult, connect
 from safe_rl.reproduction.runner import experiment_paths, train_planned, write_records
 from safe_rl.sweeps.report import paper_fit, point_row, write_effects, write_paper_fit, write_summary
@@ -37,9 +37,8 @@ MAX_MANIFEST_BYTES = 10_000_000
 
 
 def _write_json(path: Path, data) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(data, indent=1, default=str, allow_nan=False) + "\n")
-    os.replace(tmp, path)
+    text = json.dumps(data, indent=1, default=str, allow_nan=False) + "\n"
+    write_atomically(path, lambda fh: fh.write(text.encode()))
 
 
 def _manifest(sweep: Sweep) -> dict:

@@ -43,23 +43,36 @@ class ControlAffineSystem(ABC):
     gradient is meaningful (``lyapunov`` is checked against autograd in the tests).
     """
 
-    #: names of the state coordinates, e.g. ``("theta", "theta_dot")``
     state_names: tuple[str, ...] = ()
-    #: number of control inputs
+    """Names of the state coordinates, e.g. ``("theta", "theta_dot")``; their number is
+    :attr:`state_dim`, and plots and ``safe-rl evaluate --plot`` label the state with them."""
     control_dim: int = 1
-    #: for each state coordinate, the period if it wraps (angles) or ``None``
+    """Number of control inputs (the time-optimal rows of ``safe-rl bound`` need 1)."""
     periods: tuple[float | None, ...] = ()
-    #: time between two decisions of the agent, seconds
+    """Per state coordinate, its period if it wraps (an angle: ``2π``), else ``None``; periodic
+    coordinates are wrapped into ``[-period/2, period/2)`` and the RBF grid wraps around them."""
     decision_interval: float = 0.25
-    #: trials longer than this many decisions are truncated
+    """Seconds between two decisions of the agent: ``w`` is held this long, the reward is −1 per
+    decision and ``gamma`` discounts per decision."""
     max_steps: int = 1000
-    #: the unit configs express controller parameters in (the pendulum: u_max)
+    """Trial limit in decisions: a trial that has not reached the goal after this many is
+    truncated (``max_steps · decision_interval`` seconds)."""
     param_unit: float = 1.0
-    #: per state coordinate, the ``(low, high)`` box a function approximator should cover
+    """The unit configs express controller parameters in: ``sarsa.values``, ``cacla.actor_init``
+    and a suite's ``baselines`` are multiplied by it to give ``w`` (the pendulum's is its torque
+    bound ``u_max``). ``cacla.sigma_start``/``sigma_end`` are not scaled: they are in ``w``'s units."""
     feature_box: tuple[tuple[float, float], ...] = ()
-    #: the CLF safety filter's blending band (in units of ``L̇``; 0: the exact projection), see
-    #: :class:`~safe_rl.systems.torque_filter.CLFFilteredTorque`
+    """Per state coordinate, the ``(low, high)`` box the RBF grid (``rbf.centers``) covers; it
+    should hold the states the trials visit (``safe-rl check`` tests it; outside the box the grid
+    extrapolates)."""
     filter_band: float = 0.0
+    """The CLF safety filter's blending band, in units of ``L̇`` (0: the exact projection), see
+    :class:`~safe_rl.systems.torque_filter.CLFFilteredTorque`."""
+    descends: bool = True
+    """Whether the closed loop descends by construction (``L̇ ≤ 0``, or ``L`` rises only toward 0
+    where it is negative): then the integrators accept a step only if ``L`` stays within the
+    audit's allowance (:func:`safe_rl.integration.clf.descent_allowance`), so integration error
+    cannot make it rise. ``False`` for a closed loop that may raise ``L`` (raw torques)."""
 
     @property
     def state_dim(self) -> int:
@@ -88,12 +101,6 @@ class ControlAffineSystem(ABC):
     @abstractmethod
     def control_high(self) -> torch.Tensor:
         """Upper torque bound, shape ``(control_dim,)``."""
-
-    def clip_control(self, u: torch.Tensor) -> torch.Tensor:
-        """Clip a control into the torque bounds (both sides)."""
-        low = self.control_low.to(u)
-        high = self.control_high.to(u)
-        return torch.minimum(torch.maximum(u, low), high)
 
     # ---- Lyapunov function and regions --------------------------------------------------------
     @abstractmethod

@@ -37,7 +37,7 @@ pump hard; large ``w`` damps the cart and pumps gently.
 ``sup sign(ẋ)·a/b`` over the start's level set is about 22.56 N with these constants; the
 default ``F_max = 25 N`` is *proved* sufficient on the whole level set by
 :func:`~safe_rl.systems.cart_pole_feasibility.certify_descent_feasible` (interval branch and
-bound, 0.1 s), and the constructor runs that proof for any constants,
+bound; its cost: docs/safety.md), and the constructor runs that proof for any constants,
 refusing a force bound it cannot prove. So from any state with ``L ≤ L(start)`` both the
 parameter-mode law and the filtered torque (``α = 0``) keep ``L̇ ≤ 0``: the level set is
 invariant and ``filter_infeasible`` never occurs on it. (With 20 N the proof is refuted: at
@@ -106,7 +106,7 @@ class CartPoleParams:
             raise ValueError(f"gain_low must be below gain_high, got {self.gain_low!r} >= {self.gain_high!r}")
 
 
-#: work bound of the constructor's proof (about 1.5 s here; the defaults need 0.2 M boxes)
+#: work bound of the constructor's proof, well above the boxes the defaults need (docs/safety.md)
 CERTIFICATE_BOXES = 4_000_000
 _CERTIFICATES: dict[CartPoleParams, FeasibilityCertificate] = {}
 

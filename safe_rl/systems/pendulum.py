@@ -53,7 +53,7 @@ class PendulumParams:
     param_low_fraction: float = 0.05
     #: decisions per second is 1 / decision_interval (paper: 4 Hz)
     decision_interval: float = 0.25
-    #: trial limit in decisions (1600 × 0.25 s = 400 s, see docs in Pendulum)
+    #: trial limit in decisions (1600 × 0.25 s = 400 s, see Pendulum)
     max_steps: int = 1600
     #: viscous friction c (torque −c·θ̇; paper: none)
     damping: float = 0.0
@@ -82,8 +82,9 @@ class Pendulum(ControlAffineSystem):
     The agent's parameter ``w`` is the MEA torque level. Its effective range is
     ``[param_low_fraction·u_max, 2·u_max]``: above ``2·u_max`` even MEA's half-torque branch is
     capped at ``u_max``, so a larger ``w`` changes nothing; ``w ≤ 0`` would stop or reverse the
-    energy pump. The trial limit (``max_steps``, 400 s by default) lies well beyond the slowest
-    member of the family (``w = 0.05·u_max`` reaches G1 in about 170 s).
+    energy pump. The trial limit (``max_steps``, 400 s by default) lies beyond the slowest
+    member of the family, ``w = 0.05·u_max`` (its end-time and the command that measures it:
+    REPRODUCTION.md, choice 6).
 
     Examples:
         >>> import torch
@@ -222,8 +223,8 @@ class Pendulum(ControlAffineSystem):
         With ``taper`` (the default) the same law also caps the pump just below G2:
         ``u = sgn(θ̇)·min(|MEA|, k·(M_top − M))``, so the torque falls continuously to 0 at
         ``M_top`` instead of jumping from ``w`` to 0. Energy still rises strictly
-        (``dM/dt = |θ̇|·|u| ≥ 0``) and the end-time changes by well under a millisecond
-        (measured in the tests), but an adaptive integrator no longer has to resolve
+        (``dM/dt = |θ̇|·|u| ≥ 0``) and the end-time changes little (what it does to training
+        is measured in REPRODUCTION.md, choice 2), but an adaptive integrator no longer has to resolve
         thousands of switches while the state slides along ``M = M_top``.
         """
         return self._control(x[..., THETA:THETA + 1], x[..., THETA_DOT:THETA_DOT + 1], prepared)

@@ -1,5 +1,5 @@
-/* The pendulum's closed loop for the native RK4 kernel: Pendulum.closed_loop_columns and
- * Pendulum.goal_event_columns in C, operation for operation (see pendulum.py).
+/* The pendulum's closed loop for the native kernels: Pendulum.closed_loop_columns,
+ * Pendulum.goal_event_columns and Pendulum.lyapunov in C, operation for operation (see pendulum.py).
  * Constants c: a = g/l, b = 1/(m l^2), damping, u_max, eps_dot, dissipation gain k,
  * M_top, goal_radius^2, taper (0/1). Prepared parameter q: (w, phi, eps) of eq. 14. */
 #include <math.h>
@@ -51,6 +51,10 @@ static void rhs(const double *c, const double *x, const double *q, double *dx) {
     }
     dx[0] = theta_dot;
     dx[1] = a * sin(x[0]) + b * u;
+}
+
+static double lyapunov(const double *c, const double *x) {  /* Pendulum.lyapunov: M_top - M */
+    return c[6] - (c[0] * (1.0 + cos(x[0])) + 0.5 * (x[1] * x[1]));
 }
 
 static double event(const double *c, const double *x) {

@@ -35,6 +35,9 @@ class RawTorque(ControlAffineSystem):
         0.225
     """
 
+    #: raw torques may raise ``L`` (the audit flags it); the filter below descends again
+    descends = False
+
     def __init__(self, system: ControlAffineSystem) -> None:
         if system.control_dim != 1:
             raise ValueError(f"torque wrappers need a system with one control input, got {system.control_dim}")
@@ -104,6 +107,24 @@ class RawTorque(ControlAffineSystem):
         return w.clamp(self._low, self._high)
 
 
+def check_filter_rates(alpha: float, inside_rate: float, band: float | None = 0.0) -> None:
+    """The one check of the CLF filter's rates: ``alpha >= 0``, ``inside_rate > 0``, ``band >= 0``
+    (``None``: the system's own band); ``ValueError`` naming the first that is not.
+
+    Examples:
+        >>> check_filter_rates(0.25, 0.0)
+        Traceback (most recent call last):
+        ...
+        ValueError: inside_rate must be > 0, got 0.0
+    """
+    if not alpha >= 0:
+        raise ValueError(f"alpha must be >= 0, got {alpha!r}")
+    if not inside_rate > 0:
+        raise ValueError(f"inside_rate must be > 0, got {inside_rate!r}")
+    if band is not None and not band >= 0:
+        raise ValueError(f"band must be >= 0, got {band!r}")
+
+
 class CLFFilteredTorque(RawTorque):
     """``system`` with its torque as the action, projected onto the CLF's admissible interval.
 
@@ -141,16 +162,15 @@ class CLFFilteredTorque(RawTorque):
         -0.216506
     """
 
+    #: the filtered closed loop descends wherever the filter is feasible (a step where it is not
+    #: cannot be accepted by the CLF-aware integrators and ends its lane, flagged)
+    descends = True
+
     def __init__(self, system: ControlAffineSystem, alpha: float = 0.0, inside_rate: float = 1.0,
                  band: float = 0.0) -> None:
         super().__init__(system)
-        if not band >= 0:
-            raise ValueError(f"band must be >= 0, got {band!r}")
+        check_filter_rates(alpha, inside_rate, band)
         self.band = float(band)
-        if not alpha >= 0:
-            raise ValueError(f"alpha must be >= 0, got {alpha!r}")
-        if not inside_rate > 0:
-            raise ValueError(f"inside_rate must be > 0, got {inside_rate!r}")
         self.alpha = float(alpha)
         self.inside_rate = float(inside_rate)
 

@@ -19,11 +19,12 @@ from __future__ import annotations
 import copy
 import hashlib
 import math
-import os
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import torch
+
+from safe_rl.files import write_atomically
 
 if TYPE_CHECKING:
     from safe_rl.envs.clf_env import CLFEnv
@@ -68,9 +69,8 @@ def save_checkpoint(path: str | Path, payload: dict) -> None:
     """Atomically write ``payload`` (tensors, numbers, strings, nested dicts/lists) with its digest."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save({"format": FORMAT, "digest": content_digest(payload), "payload": payload}, tmp)
-    os.replace(tmp, path)
+    blob = {"format": FORMAT, "digest": content_digest(payload), "payload": payload}
+    write_atomically(path, lambda fh: torch.save(blob, fh))
 
 
 def load_checkpoint(path: str | Path, fingerprint: str) -> dict:

@@ -22,31 +22,34 @@ import yaml
 
 from safe_rl.files import read_regular_file
 from safe_rl.integration.integrator import IntegratorConfig
+from safe_rl.modules.rbf import check_grid_options
+from safe_rl.objectives.linear import check_discount
 
 
 class ConfigError(ValueError):
     """A config file is malformed; the message names the file and the key."""
 
 
-#: the loosest dopri5 tolerances training accepts. Measured with the native dopri5: rtol 1e-3 /
-#: atol 1e-6 (MATLAB's defaults) flagged 2-5 % of all steps as violations (L rising by
-#: integration error past the audit's 5e-5; SARSA 4 and CACLA, 20 runs × 100 trials: 8 419 and
-#: 5 376 of about 200 000), rtol 1e-4 / atol 1e-7 about half as many, rtol 1e-5 / atol 1e-8 none
-#: in those runs but 11 in the full Table 1 (12.5 million lane-steps; SARSA 1 and 2), and
-#: rtol 1e-6 / atol 1e-9 none in the full Table 1
-TRAINING_TOLERANCES = {"rtol": 1e-6, "atol": 1e-9}
 
 
 @dataclass
 class SarsaConfig:
     """SARSA (paper Section 3.3)."""
 
-    alpha: float = 0.3  # learning rate α of eq. 3
-    epsilon_start: float = 0.1  # ε-greedy exploration at trial 1 ...
-    epsilon_end: float = 0.0  # ... linearly to this at the last trial
-    values: list[float] = field(default_factory=lambda: [0.5, 1.0])  # the two w, in units of system.param_unit
-    tie_break: Literal["random", "first"] = "random"  # greedy ties (all of Q starts equal): random or lowest index
-    q_init: float = 0.0  # initial Q of every action, as the mean over the feature box (equal weights)
+    alpha: float = 0.3
+    """Learning rate α of eq. 3."""
+    epsilon_start: float = 0.1
+    """ε-greedy exploration at trial 1, falling linearly to ``epsilon_end`` at the last trial."""
+    epsilon_end: float = 0.0
+    """ε-greedy exploration at the last trial."""
+    values: list[float] = field(default_factory=lambda: [0.5, 1.0])
+    """The parameters ``w`` the agent chooses among, in units of the system's ``param_unit`` (the
+    pendulum's: ``u_max``)."""
+    tie_break: Literal["random", "first"] = "random"
+    """Greedy ties (all of ``Q`` starts equal): broken at random, or toward the lowest index."""
+    q_init: float = 0.0
+    """Initial ``Q`` of every action, as the mean over the feature box (equal weights); a return,
+    in the reward's units (−1 per decision)."""
 
     def validate(self) -> None:
         _check(0 < self.alpha <= 1, "alpha", "must lie in (0, 1]")
@@ -61,12 +64,21 @@ class SarsaConfig:
 class CaclaConfig:
     """CACLA (paper Sections 1.1.1 and 3.3)."""
 
-    alpha_critic: float = 0.3  # α_V of eq. 6
-    alpha_actor: float = 0.1  # α_π of eq. 9
-    sigma_start: float = 0.225  # Gaussian exploration σ (eq. 8) at trial 0 ...
-    sigma_end: float = 0.0  # ... linearly to this at the last trial
-    actor_init: float = 0.5  # initial actor output, in units of system.param_unit (the paper is silent)
-    actor_target: Literal["applied", "sent"] = "applied"  # learn toward the w applied, or the raw sample
+    alpha_critic: float = 0.3
+    """Critic learning rate α_V of eq. 6."""
+    alpha_actor: float = 0.1
+    """Actor learning rate α_π of eq. 9."""
+    sigma_start: float = 0.225
+    """Gaussian exploration σ (eq. 8) at trial 0, falling linearly to ``sigma_end`` at the last
+    trial; in the units of ``w`` itself (added to the actor's output as it is, not scaled by
+    ``param_unit``)."""
+    sigma_end: float = 0.0
+    """Gaussian exploration σ at the last trial, in the units of ``w`` (like ``sigma_start``)."""
+    actor_init: float = 0.5
+    """Initial actor output, in units of the system's ``param_unit`` (the pendulum's: ``u_max``;
+    the paper is silent)."""
+    actor_target: Literal["applied", "sent"] = "applied"
+    """Learn toward the ``w`` the safety transform applied, or toward the raw sample sent."""
 
     def validate(self) -> None:
         _check(0 < self.alpha_critic <= 1, "alpha_critic", "must lie in (0, 1]")
@@ -80,16 +92,22 @@ class CaclaConfig:
 class RBFConfig:
     """The grid of Gaussian units (paper eq. 17–18, Section 3.3)."""
 
-    centers: list[int] = field(default_factory=lambda: [34, 31])  # units per state dimension (1054)
-    width_scale: float = 1.0  # σ_j = (width_scale · spacing_j)², see REPRODUCTION.md
-    normalize: bool = False  # divide activations by their sum
-    periodic_offset: float = 0.0  # first centre of an angle at low + offset·spacing (0.5: between grid points)
+    centers: list[int] = field(default_factory=lambda: [34, 31])
+    """Units per state dimension, one entry per state coordinate, spread over the system's
+    ``feature_box`` (the pendulum's 34 × 31 = 1054)."""
+    width_scale: float = 1.0
+    """Unit width: ``σ_j = (width_scale · spacing_j)²``, see REPRODUCTION.md."""
+    normalize: bool = False
+    """Divide the activations by their sum."""
+    periodic_offset: float = 0.0
+    """On a periodic coordinate (an angle), the first centre lies at ``low + offset · spacing``
+    (0.5: between the grid points)."""
 
     def validate(self) -> None:
         _check(len(self.centers) >= 1 and all(isinstance(c, int) and c >= 1 for c in self.centers), "centers",
                "must be a list of positive integers")
-        _check(0 < self.width_scale <= 100, "width_scale", "must lie in (0, 100]")
-        _check(0 <= self.periodic_offset < 1, "periodic_offset", "must lie in [0, 1)")
+        check_grid_options(self.width_scale, self.periodic_offset)  # the grid's own rule
+        _check(self.width_scale <= 100, "width_scale", "must be <= 100 in a config (wider units see the whole box)")
 
 
 @dataclass
@@ -97,24 +115,41 @@ class ExperimentConfig:
     """One experiment of Table 1: an algorithm, its hyperparameters, ``runs`` independent lanes."""
 
     name: str = "experiment"
+    """The experiment's name: it names the run's folder (``OUT/NAME/``) and its rows."""
     algorithm: Literal["sarsa", "cacla"] = "cacla"
-    system: str = "pendulum"  # a registered name, "package.module:ClassName", or a safe_rl.systems entry point
-    system_params: dict[str, Any] = field(default_factory=dict)  # overrides of the system's constructor
-    runs: int = 20  # independent runs, trained as lanes of one batched env
-    trials: int = 1000  # trials per run; the last one is greedy
-    gamma: float = 0.5  # discount γ
+    """The learner: ``sarsa`` (discrete ``w``, :class:`SarsaConfig`) or ``cacla`` (continuous ``w``,
+    :class:`CaclaConfig`)."""
+    system: str = "pendulum"
+    """A registered name, ``"module:ClassName"`` (looked up beside the config file first, then in
+    the current folder, then on the import path), or a ``safe_rl.systems`` entry point."""
+    system_params: dict[str, Any] = field(default_factory=dict)
+    """Keyword arguments of the system's constructor (names to numbers, flags or names), in the
+    system's own units."""
+    runs: int = 20
+    """Independent runs, trained as lanes of one batched env."""
+    trials: int = 1000
+    """Trials per run; the last one is greedy (no exploration), so at least 2."""
+    gamma: float = 0.5
+    """Discount γ per decision."""
     seed: int = 0
-    paper_end_time: float | None = None  # the paper's Table 1 value, for the report
-    checkpoint_every: int = 50  # trials (of the slowest lane) between checkpoints
-    #: run each training step under torch.compile (the first step of each lane count compiles,
-    #: about 20 s cold, a few seconds from the cache): one graph with a native interval, two
-    #: around a torch interval; the numbers are those of the eager step up to rounding
+    """Seed of the run's random streams (exploration, tie breaks)."""
+    paper_end_time: float | None = None
+    """The paper's Table 1 end-time for this experiment, for the report (``null``: none)."""
+    checkpoint_every: int = 50
+    """Trials (of the slowest lane) between two checkpoints."""
     compile: bool = False
+    """Run each training step under ``torch.compile`` (the first step of each lane count compiles
+    once, cold or from the cache: docs/speed.md): one graph with a native interval, two around a
+    torch interval; the numbers are those of the eager step up to rounding."""
     integrator: IntegratorConfig = field(
         default_factory=lambda: IntegratorConfig(method="rk4", compile=True, native=True))
+    """How each decision interval is integrated (:class:`~safe_rl.integration.integrator.IntegratorConfig`)."""
     rbf: RBFConfig = field(default_factory=RBFConfig)
+    """The RBF grid of the value and policy networks (:class:`RBFConfig`)."""
     sarsa: SarsaConfig = field(default_factory=SarsaConfig)
+    """SARSA's settings, read when ``algorithm: sarsa`` (:class:`SarsaConfig`)."""
     cacla: CaclaConfig = field(default_factory=CaclaConfig)
+    """CACLA's settings, read when ``algorithm: cacla`` (:class:`CaclaConfig`)."""
 
     def validate(self) -> None:
         _check(isinstance(self.name, str) and NAME_PATTERN.fullmatch(self.name) is not None, "name",
@@ -122,8 +157,10 @@ class ExperimentConfig:
                "(it names the run's folder)")
         _check(self.algorithm in ("sarsa", "cacla"), "algorithm", "must be 'sarsa' or 'cacla'")
         _check(1 <= self.runs <= MAX_RUNS, "runs", f"must lie in [1, {MAX_RUNS}]")
-        _check(2 <= self.trials <= MAX_TRIALS, "trials", f"must lie in [2, {MAX_TRIALS}]")
-        _check(0 <= self.gamma <= 1, "gamma", "must lie in [0, 1]")
+        _check(2 <= self.trials <= MAX_TRIALS, "trials",
+               f"must lie in [2, {MAX_TRIALS}], got {self.trials!r}: exploration falls linearly from its start "
+               "value at the first trial to its end value at the last (the greedy one), which takes two")
+        check_discount(self.gamma)
         _check(0 <= self.seed < 2**63, "seed", "must lie in [0, 2**63)")
         _check(self.checkpoint_every >= 1, "checkpoint_every", "must be >= 1")
         _check(self.paper_end_time is None or (math.isfinite(self.paper_end_time) and self.paper_end_time > 0),
@@ -139,11 +176,6 @@ class ExperimentConfig:
                 getattr(self, name).validate()
             except ValueError as err:
                 raise ValueError(f"{name}.{err}") from None
-        if self.integrator.method == "dopri5":
-            for key, loosest in TRAINING_TOLERANCES.items():
-                _check(getattr(self.integrator, key) <= loosest, f"integrator.{key}",
-                       f"must be <= {loosest:g} for training: looser tolerances let integration error raise L "
-                       "past the audit's tolerance (flagged as violations)")
         try:
             system = make_system(self.system, **self.system_params)
         except (ValueError, TypeError) as err:
@@ -177,8 +209,12 @@ class SuiteConfig:
     """A file that names several experiment files (relative to itself)."""
 
     name: str = "suite"
+    """The suite's name."""
     experiments: list[str] = field(default_factory=list)
-    baselines: list[float] = field(default_factory=lambda: [1.0, 0.5])  # constant-w rows, units of param_unit
+    """Experiment files, relative to the suite file."""
+    baselines: list[float] = field(default_factory=lambda: [1.0, 0.5])
+    """Constant-``w`` controllers tabulated beside the learners, in units of the system's
+    ``param_unit``."""
 
 
 #: limits that keep a config from asking for more than a machine can give (each error names them)
@@ -305,6 +341,25 @@ def _strict_load(text: str):
         loader.dispose()
 
 
+def _yaml_error(err: yaml.YAMLError) -> str:
+    """A YAML syntax error in one line, with the line and column where it was found.
+
+    Examples:
+        >>> try:
+        ...     _strict_load("name: x\\ncacla:\\n  alpha_actor: [0.1\\nrbf: {}\\n")
+        ... except yaml.YAMLError as err:
+        ...     print(_yaml_error(err))
+        not valid YAML at line 4, column 4: expected ',' or ']', but got ':' (while parsing a flow sequence that starts at line 3, column 16)
+    """
+    mark = getattr(err, "problem_mark", None)
+    problem = getattr(err, "problem", None) or str(err).splitlines()[0]
+    where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+    context, context_mark = getattr(err, "context", None), getattr(err, "context_mark", None)
+    if context and context_mark is not None:
+        context = f"{context} that starts at line {context_mark.line + 1}, column {context_mark.column + 1}"
+    return f"not valid YAML{where}: {problem}" + (f" ({context})" if context else "")
+
+
 def _read_yaml(path: Path) -> dict:
     try:
         raw = read_regular_file(path, MAX_FILE_BYTES)
@@ -319,7 +374,7 @@ def _read_yaml(path: Path) -> dict:
     except ConfigError as err:
         raise ConfigError(f"{path}: {err}") from None
     except yaml.YAMLError as err:
-        raise ConfigError(f"{path}: not valid YAML ({str(err).splitlines()[0]})") from None
+        raise ConfigError(f"{path}: {_yaml_error(err)}") from None
     except RecursionError:
         raise ConfigError(f"{path}: nested too deeply") from None
     if not isinstance(data, dict):
@@ -327,12 +382,28 @@ def _read_yaml(path: Path) -> dict:
     return data
 
 
+def _resolve_beside(system: str, path: Path) -> None:
+    """Resolve (and so register) a config's system, its ``module:Class`` looked for in the config
+    file's folder first, then in the current folder (see :func:`~safe_rl.systems.registry.resolve_system`)."""
+    from safe_rl.systems.registry import resolve_system
+
+    try:
+        resolve_system(system, folders=(path.parent, ""))
+    except ValueError as err:
+        raise ValueError(f"system: {err}") from None
+
+
 def load_experiment(path: str | Path) -> ExperimentConfig:
-    """Load and validate one experiment file; errors name the key and the file."""
+    """Load and validate one experiment file; errors name the key and the file.
+
+    A ``system: "module:Class"`` is imported from the file's folder first, then from the
+    current folder, then from ``sys.path`` (no ``PYTHONPATH`` needed for a module beside it).
+    """
     path = Path(path)
     data = _read_yaml(path)
     try:
         cfg = _build(ExperimentConfig, data)
+        _resolve_beside(cfg.system, path)
         cfg.validate()
     except ConfigError as err:
         raise ConfigError(f"{path}: {err}") from None

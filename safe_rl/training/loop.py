@@ -25,6 +25,7 @@ import torch
 
 from safe_rl.envs.factory import make_env
 from safe_rl.errors import NonFiniteStateError
+from safe_rl.integration.integrator import IntegratorConfig
 from safe_rl.modules.exploration import LaneGenerators, RandomStream
 from safe_rl.training.agents import Agent, build_agent
 from safe_rl.training.checkpoint import (CheckpointError, check_run_meaning, check_run_state, load_checkpoint,
@@ -32,6 +33,7 @@ from safe_rl.training.checkpoint import (CheckpointError, check_run_meaning, che
 from safe_rl.training.config import ExperimentConfig
 from safe_rl.training.lane_groups import lane_slices, merged_config
 from safe_rl.training.records import TrialRecords
+from safe_rl.systems.base import ControlAffineSystem
 from safe_rl.training.step import ACCUMULATORS, RECORD_COLUMNS, LaneState, StepOutcome, TrainingStep
 
 if TYPE_CHECKING:
@@ -60,6 +62,25 @@ def fingerprint(cfg: ExperimentConfig | Sequence[ExperimentConfig]) -> str:
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
+#: a run of at least this many trials compiles the torch interval of a system without a native
+#: kernel (when the experiment compiles its step): the compile (seconds, once) is repaid many times
+#: over by the cheaper step; shorter runs (smoke tests, ``--quick``) stay eager
+AUTO_COMPILE_TRIALS = 50
+
+
+def training_integrator(merged: ExperimentConfig, system: ControlAffineSystem) -> IntegratorConfig:
+    """The experiment's integrator, with the torch interval compiled where it pays: ``compile``
+    set when the experiment compiles its step, runs :data:`AUTO_COMPILE_TRIALS` trials or more,
+    and no native kernel will run (none asked for, or the system has none)."""
+    integrator = dataclasses.replace(merged.integrator)
+    no_native = not integrator.native or system.native_system() is None
+    if merged.compile and not integrator.compile and no_native and merged.trials >= AUTO_COMPILE_TRIALS:
+        integrator.compile = True
+        log.info("integrator: %d trials and no native kernel for %s: compiling the torch %s interval",
+                 merged.trials, type(system).__name__, integrator.method)
+    return integrator
+
+
 def make_training_env(cfg: ExperimentConfig | Sequence[ExperimentConfig], device):
     """The constrained env of an experiment (discrete parameters for SARSA).
 
@@ -68,17 +89,18 @@ def make_training_env(cfg: ExperimentConfig | Sequence[ExperimentConfig], device
     """
     blocks = [cfg] if isinstance(cfg, ExperimentConfig) else list(cfg)
     merged = merged_config(blocks)
+    from safe_rl.systems.registry import make_system
+
+    system = make_system(merged.system, **merged.system_params)
     values = None
     if merged.algorithm == "sarsa":
-        from safe_rl.systems.registry import make_system
-
-        unit = make_system(merged.system, **merged.system_params).param_unit
+        unit = system.param_unit
         if len(blocks) == 1:
             values = [v * unit for v in merged.sarsa.values]
         else:
             values = torch.tensor([[v * unit for v in b.sarsa.values] for b in blocks for _ in range(b.runs)],
                                   dtype=torch.float64)
-    return make_env(merged.system, num_envs=merged.runs, integrator=dataclasses.replace(merged.integrator),
+    return make_env(merged.system, num_envs=merged.runs, integrator=training_integrator(merged, system),
                     device=device, discrete_values=values, **merged.system_params)
 
 
@@ -238,7 +260,9 @@ class _Run:
             raise NonFiniteStateError(
                 f"training stopped: lane {lane} (run {lane}) reached a non-finite state or Lyapunov value at step "
                 f"{int(before.acc[lane, STEPS]) + 1} of trial {int(before.trial[lane]) + 1} (batched step "
-                f"{self.env_steps}); nothing about it can be certified safe")
+                f"{self.env_steps}); nothing about it can be certified safe (the integrators end a lane whose "
+                f"step cannot keep L from rising: an integrator too coarse for the system, or a controller "
+                f"family that does not descend; `safe-rl check` tests the latter)")
 
     # ---- checkpoints --------------------------------------------------------------------------
     @property

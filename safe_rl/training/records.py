@@ -9,6 +9,8 @@ from typing import Sequence
 import numpy as np
 import torch
 
+from safe_rl.files import write_atomically
+
 #: the most a records file may unpack to (1000 trials × 20 runs is about 1 MB)
 MAX_RECORDS_BYTES = 1 << 30
 FLOAT_FIELDS = ("end_time", "ret", "mean_w")
@@ -152,8 +154,10 @@ class TrialRecords:
                              f"[{param_low:g}, {param_high:g}]")
 
     def save_npz(self, path: str | Path) -> None:
-        """Write every field as a numpy array."""
-        np.savez(path, **{k: v.cpu().numpy() for k, v in self.as_dict().items()})
+        """Write every field as a numpy array, atomically (:func:`safe_rl.files.write_atomically`:
+        a reader sees the old file or the new one); :meth:`load_npz` reads it."""
+        arrays = {k: v.cpu().numpy() for k, v in self.as_dict().items()}
+        write_atomically(path, lambda fh: np.savez(fh, **arrays))
 
     @classmethod
     def load_npz(cls, path: str | Path) -> TrialRecords:

@@ -35,7 +35,7 @@ log = logging.getLogger(__name__)
 
 #: inductor options of the compiled step: a buffer read more than once (the features ``φ``) is
 #: computed once rather than inlined into each reader, and the fixed shapes are not re-asserted
-#: on every call (together about a fifth of a 20-lane step, measured)
+#: on every call (each measurably cheaper: ``python benchmarks/step_breakdown.py``)
 COMPILE_OPTIONS = {"realize_reads_threshold": 1, "size_asserts": False}
 
 #: the running totals of each lane's current trial, as the columns of ``LaneState.acc``

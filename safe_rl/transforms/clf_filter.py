@@ -39,7 +39,7 @@ from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
 from safe_rl.systems.base import ControlAffineSystem
-from safe_rl.systems.torque_filter import CLFFilteredTorque, RawTorque
+from safe_rl.systems.torque_filter import CLFFilteredTorque, RawTorque, check_filter_rates
 from safe_rl.transforms.attachment import FreshCopies, base_env_of
 from safe_rl.transforms.lyapunov_constraint import sanitize_param
 
@@ -94,12 +94,7 @@ class CLFSafetyFilter(FreshCopies, Transform):
     def __init__(self, alpha: float = 0.0, *, inside_rate: float = 1.0, band: float | None = None,
                  system: ControlAffineSystem | None = None, action_key: NestedKey = "action",
                  observation_key: NestedKey = "observation") -> None:
-        if not alpha >= 0:
-            raise ValueError(f"alpha must be >= 0, got {alpha!r}")
-        if not inside_rate > 0:
-            raise ValueError(f"inside_rate must be > 0, got {inside_rate!r}")
-        if band is not None and not band >= 0:
-            raise ValueError(f"band must be >= 0, got {band!r}")
+        check_filter_rates(alpha, inside_rate, band)
         if isinstance(system, RawTorque):
             system = system.system
         if system is not None and not isinstance(system, ControlAffineSystem):

@@ -55,6 +55,11 @@ def uncovered_step(entries) -> torch.Tensor:
 def sanitize_param(action: torch.Tensor, low: float, high: float, fallback: float):
     """Map any action into ``[low, high]``; returns ``(w, corrected)``.
 
+    NaN becomes ``fallback``, ``±inf`` and everything outside the range the nearer bound; a value
+    inside is kept and not ``corrected``. The one mapping of an action into the family's range:
+    :meth:`LyapunovConstraint.map_action`, :meth:`~safe_rl.envs.CLFEnv.clamp_param` and the safety
+    filter's nominal torque all call it.
+
     Examples:
         >>> import torch
         >>> a = torch.tensor([[float("nan")], [-1.0], [0.2], [9.0]], dtype=torch.float64)

@@ -8,12 +8,15 @@
  * with rk4_interval.c, which is compiled above this file). The tests hold it to the torch
  * version to rounding.
  *
- * The system's rhs/event and STATE_DIM/PREP_DIM come from above (see NativeSystem in native.py).
+ * The system's rhs/event/lyapunov and STATE_DIM/PREP_DIM come from above (see NativeSystem in
+ * native.py). With use_clf, a step is accepted only if L at its end (or goal entry) lies within
+ * the allowance of clf.descent_allowance, max(L(start), 0) + slack * elapsed / duration, and a
+ * step rejected for L shrinks by DP_CLF_SHRINK at least (integrate_dopri5's lyapunov argument).
  */
 #include <math.h>
 #include <stdint.h>
 
-/* DP_SAFETY, DP_MIN_FACTOR, DP_MAX_FACTOR, DP_MIN_STEP and DP_PACE_START are written above this
+/* DP_SAFETY, DP_MIN_FACTOR, DP_MAX_FACTOR, DP_MIN_STEP, DP_PACE_START and DP_CLF_SHRINK are written above this
  * file by native.kernel_source from the constants of dopri5.py (one definition of the controller). */
 
 static const double DP_A[5][5] = {
@@ -34,8 +37,8 @@ static const double DP_E[7] = {71.0 / 57600, 0.0, -71.0 / 16695, 71.0 / 1920, -1
  * largest number of attempts of any lane (the batched loop's count); attempts_out[1]: their sum. */
 int64_t safe_rl_dopri5_interval(int64_t n, const double *x0, const double *q, const double *c,
                                 double duration, double rtol, double atol, int64_t max_attempts,
-                                double *x_out, uint8_t *hit_out, double *time_out,
-                                int64_t *attempts_out) {
+                                int64_t use_clf, double slack, double *x_out, uint8_t *hit_out,
+                                double *time_out, int64_t *attempts_out) {
     int64_t most = 0, total = 0;
     for (int64_t lane = 0; lane < n; lane++) {
         const double *ql = q + lane * PREP_DIM;
@@ -46,6 +49,9 @@ int64_t safe_rl_dopri5_interval(int64_t n, const double *x0, const double *q, co
         rhs(c, x, ql, k[0]);
         int finite = 1;
         for (int i = 0; i < STATE_DIM; i++) finite = finite && isfinite(x[i]) && isfinite(k[0][i]);
+        double l_start = use_clf ? lyapunov(c, x) : 0.0;
+        finite = finite && isfinite(l_start);
+        const double l_floor = isnan(l_start) || l_start > 0.0 ? l_start : 0.0;  /* torch.clamp_min */
         if (!finite) {  /* a state no step size can integrate: NaN out, not an endless loop */
             for (int i = 0; i < STATE_DIM; i++) x_out[lane * STATE_DIM + i] = NAN;
             hit_out[lane] = 0;
@@ -87,23 +93,32 @@ int64_t safe_rl_dopri5_interval(int64_t n, const double *x0, const double *q, co
                 sq += r * r;
             }
             double err = sqrt(sq / STATE_DIM);
-            if (err <= 1.0) {  /* accepted */
+            int clf_reject = 0;
+            if (err <= 1.0) {  /* the error is met: where the step leaves the lane */
                 double g1 = event(c, xn);
-                if (event_at(c, x, k[0], xn, k[6], h_try, 0.5) <= 0 || g1 <= 0 || g0 <= 0) {
-                    double s = first_crossing(c, x, k[0], xn, k[6], h_try, g0);
+                int enter = event_at(c, x, k[0], xn, k[6], h_try, 0.5) <= 0 || g1 <= 0 || g0 <= 0;
+                double s = 1.0, t_end = t + h_try;
+                if (enter) {
+                    s = first_crossing(c, x, k[0], xn, k[6], h_try, g0);
                     hermite(x, k[0], xn, k[6], h_try, s, xs);
-                    t_hit = t + s * h_try;
+                    t_end = t + s * h_try;
+                }
+                if (use_clf && !(lyapunov(c, enter ? xs : xn) <= l_floor + slack * (t_end / duration)))
+                    clf_reject = 1;  /* L would leave its allowance: rejected */
+                else if (enter) {
+                    t_hit = t_end;
                     hit = 1;
                     for (int i = 0; i < STATE_DIM; i++) x[i] = xs[i];
                 } else {
                     for (int i = 0; i < STATE_DIM; i++) { x[i] = xn[i]; k[0][i] = k[6][i]; }
                     g0 = g1;
                 }
-                t = t + h_try;
+                if (!clf_reject) t = t + h_try;
             }
             if (isnan(err)) err = INFINITY;  /* a non-finite error shrinks the step the most */
             double factor = DP_SAFETY * pow(err > 1e-10 ? err : 1e-10, -0.2);
             factor = factor < DP_MIN_FACTOR ? DP_MIN_FACTOR : (factor > DP_MAX_FACTOR ? DP_MAX_FACTOR : factor);
+            if (clf_reject && factor > DP_CLF_SHRINK) factor = DP_CLF_SHRINK;
             h = h_try * factor;
             active = !hit && t < duration * (1 - 1e-12);
             int behind = (double)attempts * DP_PACE_START > (double)max_attempts
