@@ -19,8 +19,8 @@ rbf:
   width_scale: 1.0
   normalize: false
 integrator:
-  method: rk4           # fixed cost; 40 substeps keep the dissipation law stable (see README)
-  substeps: 40
-  chunk: 10
+  method: dopri5        # the paper's ode45 method (Dormand-Prince), CLF-aware: L cannot rise by integration error
+  rtol: 1.0e-6
+  atol: 1.0e-9
   compile: true         # the fallback when the native kernel cannot be built
   native: true          # the whole interval as one C loop (safe_rl/integration/native.py)
