@@ -75,7 +75,7 @@ def _evaluate(args: argparse.Namespace) -> int:
 
 
 def _train(args: argparse.Namespace) -> int:
-    from safe_rl.reproduction.runner import experiment_paths
+    from safe_rl.execution.runner import experiment_paths
     from safe_rl.training import load_experiment, train
 
     cfg = load_experiment(args.config)
@@ -232,7 +232,7 @@ def _reproduce(args: argparse.Namespace) -> int:
 
 
 def _sweep(args: argparse.Namespace) -> int:
-    from safe_rl.reproduction.engine import check_workers
+    from safe_rl.execution.engine import check_workers
     from safe_rl.sweeps import run_sweep
 
     check_workers(args.workers)
@@ -286,9 +286,9 @@ BOUND_BUDGET_MOST = 86_400
 def _bound(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from safe_rl.bounds import Bound
+    from safe_rl.price_of_safety.bounds import Bound
     from safe_rl.price_of_safety import price_of_safety
-    from safe_rl.result_cache import ResultCache
+    from safe_rl.price_of_safety.result_cache import ResultCache
 
     for name, most in BOUND_LIMITS.items():  # each bounds the work (and memory) of one part
         value = getattr(args, name)

@@ -1,8 +1,8 @@
 """Roll out held base-controller parameters through the constrained env.
 
 :func:`parameter_steps` is the one such rollout (the constant-``w`` trial of ``safe-rl evaluate``,
-the best constant parameter of :mod:`safe_rl.bounds`, the safe seed of
-:mod:`safe_rl.time_optimal` and the continuations of :mod:`safe_rl.safe_family` all step through
+the best constant parameter of :mod:`safe_rl.price_of_safety.bounds`, the safe seed of
+:mod:`safe_rl.price_of_safety.time_optimal` and the continuations of :mod:`safe_rl.price_of_safety.safe_family` all step through
 it); :func:`trial_end_times` reads its goal entries.
 """
 

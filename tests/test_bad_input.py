@@ -415,7 +415,7 @@ def test_workers_below_one_are_refused(tmp_path, capsys, argv, workers):
 
 def test_the_library_refuses_workers_below_one(tmp_path):
     from safe_rl.reproduction import reproduce
-    from safe_rl.reproduction.engine import connect
+    from safe_rl.execution.engine import connect
 
     for bad in (0, -2, True, 1.5):
         with pytest.raises(ValueError, match="--workers must be an integer >= 1"):
@@ -521,7 +521,7 @@ def test_local_ray_starts_under_a_long_tmpdir(tmp_path):
 
 
 def test_a_short_tmpdir_leaves_ray_alone(monkeypatch):
-    from safe_rl.reproduction import engine
+    from safe_rl.execution import engine
 
     monkeypatch.delenv("RAY_TMPDIR", raising=False)
     monkeypatch.setenv("TMPDIR", "/tmp")

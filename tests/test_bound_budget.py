@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-import safe_rl.price_of_safety as pos
+import safe_rl.price_of_safety.table as pos
 from safe_rl.cli import build_parser, main
 from safe_rl.systems import DoubleIntegrator, make_system
 from safe_rl.systems.registry import SYSTEMS

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from safe_rl.bounds import (best_constant_parameter, constant_parameter_end_times, double_integrator_time_optimal,
+from safe_rl.price_of_safety.bounds import (best_constant_parameter, constant_parameter_end_times, double_integrator_time_optimal,
                             pendulum_energy_lower_bound)
 from safe_rl.cli import main
 from safe_rl.evaluation import rollout_constant
@@ -111,7 +111,7 @@ def test_bound_cli_refuses_bad_records_before_computing(capsys, tmp_path):
 
 def test_multiple_shooting_finds_the_double_integrator_optimum():
     """Seeded by a safe controller 50 % slower, the solve lands on the exact bang-bang time."""
-    from safe_rl.time_optimal import minimum_time_solve, replay_entry_time
+    from safe_rl.price_of_safety.time_optimal import minimum_time_solve, replay_entry_time
 
     di = DoubleIntegrator()
     exact = double_integrator_time_optimal(di)["to_goal"]

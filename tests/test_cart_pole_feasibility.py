@@ -8,9 +8,10 @@ import pytest
 import torch
 
 from safe_rl import make_env
-from safe_rl.systems import CartPole, intervals
+from safe_rl.systems import CartPole
+from safe_rl.systems import interval_arithmetic as intervals
 from safe_rl.systems.cart_pole_feasibility import certify_descent_feasible, enclosing_box
-from safe_rl.systems.intervals import Interval
+from safe_rl.systems.interval_arithmetic import Interval
 
 
 def _random_intervals(n: int, gen: torch.Generator, scale: float = 10.0) -> tuple[Interval, torch.Tensor]:

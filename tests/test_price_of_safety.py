@@ -12,14 +12,14 @@ import numpy as np
 import pytest
 import torch
 
-from safe_rl.bounds import double_integrator_time_optimal
+from safe_rl.price_of_safety.bounds import double_integrator_time_optimal
 from safe_rl.cli import main
-from safe_rl.extremals import bang_bang_replay, costate_directions, hamiltonian_field, time_optimal_by_extremals
+from safe_rl.price_of_safety.extremals import bang_bang_replay, costate_directions, hamiltonian_field, time_optimal_by_extremals
 from safe_rl.price_of_safety import price_of_safety
-from safe_rl.result_cache import ResultCache
-from safe_rl.safe_family import best_family_policy
+from safe_rl.price_of_safety.result_cache import ResultCache
+from safe_rl.price_of_safety.safe_family import best_family_policy
 from safe_rl.systems import DoubleIntegrator, Pendulum
-from safe_rl.time_optimal import zero_order_hold_solve
+from safe_rl.price_of_safety.time_optimal import zero_order_hold_solve
 
 
 def test_costate_equation_is_minus_the_hamiltonian_gradient():
@@ -143,7 +143,7 @@ def test_pendulum_price_of_safety_to_the_global_optimum():
 
 def test_extremal_rk4_step_is_the_integrators_rk4():
     """The scan's own RK4 step of the state–costate field equals integrate_rk4's on that field."""
-    from safe_rl.extremals import extremal_rk4_step
+    from safe_rl.price_of_safety.extremals import extremal_rk4_step
     from safe_rl.integration.rk4 import integrate_rk4
 
     p_sys = Pendulum()
@@ -164,7 +164,7 @@ def test_extremal_rk4_step_is_the_integrators_rk4():
 def test_transcription_flow_is_the_env_rk4_on_each_interval():
     """Intervals of different lengths in one call: each as integrate_rk4 over its own length."""
     from safe_rl.integration.rk4 import integrate_rk4
-    from safe_rl.time_optimal import _Transcription
+    from safe_rl.price_of_safety.time_optimal import _Transcription
 
     p_sys = Pendulum()
     tr = _Transcription(p_sys, np.zeros(2), intervals=3, substeps=4)

@@ -11,9 +11,9 @@ import pytest
 import torch
 
 import safe_rl
-from safe_rl import result_cache
+from safe_rl.price_of_safety import result_cache
 from safe_rl.integration.integrator import IntegratorConfig
-from safe_rl.result_cache import ResultCache, computation_key, describe
+from safe_rl.price_of_safety.result_cache import ResultCache, computation_key, describe
 from safe_rl.systems import Pendulum as BuiltinPendulum
 from test_custom_system import Cart1D
 
@@ -79,8 +79,8 @@ def test_each_input_changed_is_a_miss(tmp_path, change):
 
 
 @pytest.mark.parametrize("relative", [
-    "extremals.py",  # what a row computes with
-    "safe_family.py",
+    "price_of_safety/extremals.py",  # what a row computes with
+    "price_of_safety/safe_family.py",
     "envs/clf_env.py",  # the env, transforms and integrator the rollout runs through
     "transforms/lyapunov_constraint.py",
     "integration/rk4.py",
@@ -129,7 +129,7 @@ def test_a_system_without_params_is_keyed_by_its_state(tmp_path):
 
 def test_a_system_holding_what_cannot_be_described_is_never_cached(tmp_path, caplog):
     system = Unparameterised(1.0, helper=lambda x: x)  # a function: its repr shows an address, not its code
-    with caplog.at_level(logging.WARNING, logger="safe_rl.result_cache"):
+    with caplog.at_level(logging.WARNING, logger="safe_rl.price_of_safety.result_cache"):
         assert _key(system) is None
     assert "system.helper: a value of type function has no canonical description" in caplog.text
     cache = ResultCache("rows", root=tmp_path)
@@ -162,7 +162,7 @@ def test_special_files_as_entries_are_ignored_without_reading(tmp_path, caplog):
     path = cache.path({"a": 1})
     path.unlink()
     os.mkfifo(path)  # opened for reading, it would block
-    with caplog.at_level(logging.WARNING, logger="safe_rl.result_cache"):
+    with caplog.at_level(logging.WARNING, logger="safe_rl.price_of_safety.result_cache"):
         assert cache.get({"a": 1}) is None
     assert "not a regular file" in caplog.text
     path.unlink()

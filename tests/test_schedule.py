@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from safe_rl.reproduction.schedule import LANE_COST, group_cost, plan
+from safe_rl.execution.schedule import LANE_COST, group_cost, plan
 from safe_rl.training import ExperimentConfig, load_suite
 from safe_rl.training.lane_groups import lane_key
 

@@ -203,7 +203,7 @@ def test_explicit_points_and_a_list_of_bases(tmp_path):
 
 
 def test_many_points_share_envs_where_they_can_and_fill_the_cores():
-    from safe_rl.reproduction.schedule import plan
+    from safe_rl.execution.schedule import plan
 
     cfgs = [ExperimentConfig(name=f"s{i}", algorithm="sarsa", seed=i, runs=2) for i in range(12)]
     groups = [g for w in plan(cfgs, workers=2) for g in w]
@@ -239,7 +239,7 @@ def test_paper_fit_ranks_points_by_squared_relative_error():
 
 
 def test_trial_metrics_keep_what_the_progress_line_shows():
-    from safe_rl.reproduction.engine import TrialMetrics
+    from safe_rl.execution.engine import TrialMetrics
 
     m = TrialMetrics(window=2)
     for trial, (end, viol, corr) in enumerate([(30.0, 0, 5), (float("nan"), 1, 0), (20.0, 0, 2), (10.0, 0, 1)]):
@@ -264,7 +264,7 @@ def test_work_alongside_the_groups_runs_in_a_thread_with_one_torch_thread_and_ra
     """The driver's own work (the reference rows) runs while the groups train; its error is not lost."""
     import threading
 
-    from safe_rl.reproduction.engine import _Alongside
+    from safe_rl.execution.engine import _Alongside
 
     seen = {}
 
@@ -285,7 +285,7 @@ def test_work_alongside_the_groups_runs_in_a_thread_with_one_torch_thread_and_ra
 
 @pytest.mark.slow
 def test_run_groups_does_the_work_alongside_even_with_nothing_to_train():
-    from safe_rl.reproduction.engine import run_groups
+    from safe_rl.execution.engine import run_groups
 
     calls = []
     assert run_groups([], [], progress=False, alongside=lambda: calls.append(1)) == []

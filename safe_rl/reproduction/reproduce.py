@@ -7,9 +7,9 @@ import logging
 import time
 from pathlib import Path
 
-from safe_rl.reproduction.engine import check_workers
+from safe_rl.execution.engine import check_workers
 from safe_rl.reproduction.report import table_rows, write_figures, write_table
-from safe_rl.reproduction.runner import load_records, quick_configs, run_suite
+from safe_rl.execution.runner import load_records, quick_configs, run_suite
 from safe_rl.systems.registry import make_system
 from safe_rl.training.config import load_suite
 

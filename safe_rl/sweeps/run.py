@@ -24,8 +24,8 @@ import os
 from pathlib import Path
 
 from safe_rl.files import read_regular_file, write_atomically
-from safe_rl.reproduction.engine import MemberResult, connect
-from safe_rl.reproduction.runner import experiment_paths, train_planned, write_records
+from safe_rl.execution.engine import MemberResult, connect
+from safe_rl.execution.runner import experiment_paths, train_planned, write_records
 from safe_rl.sweeps.report import paper_fit, point_row, write_effects, write_paper_fit, write_summary
 from safe_rl.sweeps.spec import Sweep, SweepPoint, load_sweep
 
@@ -86,7 +86,7 @@ def run_sweep(path: str | Path, out_dir: str | Path, *, resume: bool = False, ad
 
     Points that differ only in seed, runs (or SARSA's values) train as blocks of lanes of one
     env (:mod:`safe_rl.training.lane_groups`); the groups run as Ray tasks
-    (:func:`safe_rl.reproduction.engine.run_groups`), longest first.
+    (:func:`safe_rl.execution.engine.run_groups`), longest first.
 
     A few seconds, plus Ray's start:
 

@@ -8,7 +8,7 @@ the level set ``Ω = {L ≤ L(start)}``, then the parameter-mode law and the fil
 ``Ω``, where the condition holds again — the certified region is invariant.
 
 :func:`certify_descent_feasible` proves it by branch and bound with interval arithmetic
-(:mod:`safe_rl.systems.intervals`):
+(:mod:`safe_rl.systems.interval_arithmetic`):
 
 1. **An enclosing box.** On ``Ω``: ``|x| ≤ x_max·√(2L₀)``, ``|ẋ| ≤ √(2L₀/k_v)`` and
    ``|E| ≤ E₀·√(2L₀)`` (each term of ``L`` is at most ``L₀``). The kinetic energy
@@ -44,8 +44,8 @@ from dataclasses import dataclass
 
 import torch
 
-from safe_rl.systems import intervals
-from safe_rl.systems.intervals import Interval
+from safe_rl.systems import interval_arithmetic as intervals
+from safe_rl.systems.interval_arithmetic import Interval
 
 #: each inequality is required with this margin relative to its terms' magnitudes (module docstring, step 3)
 RELATIVE_MARGIN = 1e-12

@@ -14,11 +14,11 @@ The returned time is then checked independently: the piecewise-constant torque f
 replayed with ``solve_ivp`` (DOP853, tight tolerances) and the first entry into the goal is
 reported. So ``end_time`` is achieved by a real torque-bounded controller (an upper bound on
 the true minimum), and being a local solve it need not be the global optimum; with a lower
-bound (the pendulum's energy argument in :mod:`safe_rl.bounds`) it brackets the optimum.
+bound (the pendulum's energy argument in :mod:`safe_rl.price_of_safety.bounds`) it brackets the optimum.
 
 Examples:
     >>> from safe_rl.systems import DoubleIntegrator
-    >>> from safe_rl.time_optimal import minimum_time_solve
+    >>> from safe_rl.price_of_safety.time_optimal import minimum_time_solve
     >>> r = minimum_time_solve(DoubleIntegrator(), w=0.311)
     >>> r.converged, round(r.end_time, 2)  # exact (bang-bang, one switch): 1.9296 s
     (True, 1.93)

@@ -1,4 +1,4 @@
-"""Run the experiments of a suite on Ray (:mod:`safe_rl.reproduction.engine`) and keep their records."""
+"""Run the experiments of a suite on Ray (:mod:`safe_rl.execution.engine`) and keep their records."""
 
 from __future__ import annotations
 
@@ -8,8 +8,8 @@ import time
 from pathlib import Path
 from typing import Callable
 
-from safe_rl.reproduction.engine import MemberResult, connect, run_groups
-from safe_rl.reproduction.schedule import group_cost, plan
+from safe_rl.execution.engine import MemberResult, connect, run_groups
+from safe_rl.execution.schedule import group_cost, plan
 from safe_rl.training.config import ExperimentConfig
 from safe_rl.training.lane_groups import group_name
 from safe_rl.training.records import TrialRecords
@@ -52,7 +52,7 @@ def train_planned(configs: list[ExperimentConfig], out_dir: Path, *, workers: in
                   device: str, progress: bool, address: str | None, share_lanes: bool = True,
                   on_result: Callable[[list[MemberResult]], None] | None = None,
                   alongside: Callable[[], object] | None = None) -> list[MemberResult]:
-    """Group ``configs`` by :func:`~safe_rl.reproduction.schedule.plan` for ``workers`` cores
+    """Group ``configs`` by :func:`~safe_rl.execution.schedule.plan` for ``workers`` cores
     and train the groups as Ray tasks, longest first, each checkpointing under ``out_dir``."""
     schedule = plan(configs, workers or len(configs), share_lanes=share_lanes)
     groups = sorted((g for w in schedule for g in w), key=group_cost, reverse=True)
@@ -68,12 +68,12 @@ def run_suite(configs: list[ExperimentConfig], out_dir: str | Path, *, resume: b
               alongside: Callable[[], object] | None = None) -> list[dict]:
     """Run every experiment as Ray tasks (one core each); write records; return timings.
 
-    The schedule (:func:`safe_rl.reproduction.schedule.plan`) chooses which experiments train
+    The schedule (:func:`safe_rl.execution.schedule.plan`) chooses which experiments train
     as blocks of lanes of one env (:func:`~safe_rl.training.train_lanes`: the same records as
     alone), for the smallest predicted wall time on ``workers`` cores (default: this machine's,
     or the cluster's at ``address``); the groups go to Ray longest first.
     ``share_lanes=False`` runs every experiment in its own env. ``alongside`` is called
-    once in this process while the experiments train (see :func:`~safe_rl.reproduction.engine.run_groups`).
+    once in this process while the experiments train (see :func:`~safe_rl.execution.engine.run_groups`).
     """
     out_dir = Path(out_dir)
     if address is None:

@@ -1,10 +1,10 @@
-"""The price-of-safety table of ``safe-rl bound``: every bound of :mod:`safe_rl.bounds` for one system.
+"""The price-of-safety table of ``safe-rl bound``: every bound of :mod:`safe_rl.price_of_safety.bounds` for one system.
 
 :func:`price_of_safety` computes, in order: the closed-form rows (double integrator) and the
 energy bound (pendulum); the best constant parameter of the safe family; the global
 time-optimal swing-up by the extremal scan; its multiple-shooting cross-check (best of several
 starts); the zero-order-hold optimum at the system's decision rate; and the best state-dependent
-policy of the safe family by rollout. Each expensive row is cached (see :mod:`safe_rl.bounds`).
+policy of the safe family by rollout. Each expensive row is cached (see :mod:`safe_rl.price_of_safety.bounds`).
 
 Each row computes within a time budget (``budget`` seconds; by default only for a system outside
 the package, whose cost nobody has measured): a row that runs out of it, or whose computation
@@ -33,9 +33,9 @@ from typing import Callable, Iterator
 
 import numpy as np
 
-from safe_rl.bounds import Bound, best_constant_parameter, time_optimal_bounds
+from safe_rl.price_of_safety.bounds import Bound, best_constant_parameter, time_optimal_bounds
 from safe_rl.integration.integrator import IntegratorConfig
-from safe_rl.result_cache import ResultCache, computation_key
+from safe_rl.price_of_safety.result_cache import ResultCache, computation_key
 from safe_rl.systems.base import ControlAffineSystem
 
 #: the time budget of each row for a system outside the package, in seconds (``safe-rl bound
@@ -110,12 +110,12 @@ def _hold_label(system: ControlAffineSystem) -> str:
 
 def _key(system: ControlAffineSystem, row: str, **settings) -> dict | None:
     """Everything ``row`` runs through: this module and what it imports, the system, the settings
-    (see :func:`~safe_rl.result_cache.computation_key`)."""
+    (see :func:`~safe_rl.price_of_safety.result_cache.computation_key`)."""
     return computation_key(row, system, modules=(__name__,), **settings)
 
 
 def _extremal_row(system, cache, use_cache, run, horizon, directions) -> tuple[Bound, dict]:
-    from safe_rl.extremals import time_optimal_by_extremals
+    from safe_rl.price_of_safety.extremals import time_optimal_by_extremals
 
     def compute():
         return dataclasses.asdict(time_optimal_by_extremals(system, directions=directions, horizon=horizon))
@@ -136,7 +136,7 @@ def _extremal_row(system, cache, use_cache, run, horizon, directions) -> tuple[B
 
 
 def _cross_check_row(system, cache, use_cache, run, extremal: dict, w_best: float, intervals: int | None) -> Bound:
-    from safe_rl.time_optimal import bang_bang_seed, minimum_time_solve
+    from safe_rl.price_of_safety.time_optimal import bang_bang_seed, minimum_time_solve
 
     n = intervals or max(100, int(round(extremal["end_time"] / system.decision_interval)))
 
@@ -165,7 +165,7 @@ def _cross_check_row(system, cache, use_cache, run, extremal: dict, w_best: floa
 
 
 def _hold_row(system, cache, use_cache, run, extremal: dict) -> Bound:
-    from safe_rl.time_optimal import zero_order_hold_solve
+    from safe_rl.price_of_safety.time_optimal import zero_order_hold_solve
 
 
     def compute():
@@ -182,7 +182,7 @@ def _hold_row(system, cache, use_cache, run, extremal: dict) -> Bound:
 
 
 def _family_row(system, cache, use_cache, run, integrator, w_best: float, values: int) -> Bound:
-    from safe_rl.safe_family import best_family_policy
+    from safe_rl.price_of_safety.safe_family import best_family_policy
 
     bases = sorted(set(np.linspace(system.param_low, system.param_high, 7).tolist())
                    | ({w_best} if math.isfinite(w_best) else set()))

@@ -24,17 +24,17 @@ such systems apart. A digest detects a change, not a deliberate editor of the ca
 
 Examples:
     >>> import tempfile, os
-    >>> from safe_rl.result_cache import ResultCache, computation_key
+    >>> from safe_rl.price_of_safety.result_cache import ResultCache, computation_key
     >>> cache = ResultCache("doc", root=tempfile.mkdtemp())
     >>> cache.get_or_compute({"x": 2}, lambda: {"square": 4})
     {'square': 4}
     >>> cache.get({"x": 2})
     {'square': 4}
     >>> from safe_rl.systems import Pendulum
-    >>> key = computation_key("doc", Pendulum(), modules=["safe_rl.bounds"], grid=16)
-    >>> key == computation_key("doc", Pendulum(), modules=["safe_rl.bounds"], grid=16)
+    >>> key = computation_key("doc", Pendulum(), modules=["safe_rl.price_of_safety.bounds"], grid=16)
+    >>> key == computation_key("doc", Pendulum(), modules=["safe_rl.price_of_safety.bounds"], grid=16)
     True
-    >>> key == computation_key("doc", Pendulum(u_max=0.3), modules=["safe_rl.bounds"], grid=16)
+    >>> key == computation_key("doc", Pendulum(u_max=0.3), modules=["safe_rl.price_of_safety.bounds"], grid=16)
     False
 """
 
@@ -104,7 +104,7 @@ def describe(value: Any, where: str = "value") -> Any:
         >>> describe(object(), "system.helper")
         Traceback (most recent call last):
         ...
-        safe_rl.result_cache.Undescribable: system.helper: a value of type object has no canonical description
+        safe_rl.price_of_safety.result_cache.Undescribable: system.helper: a value of type object has no canonical description
     """
     from safe_rl.systems.base import ControlAffineSystem
 

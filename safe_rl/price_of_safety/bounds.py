@@ -3,25 +3,25 @@
 From the start state to the goal, per system (:func:`price_of_safety`, ``safe-rl bound``):
 
 * **time-optimal** under the torque bound alone (no CLF), to the *global* optimum: the scan of
-  Pontryagin extremals in :mod:`safe_rl.extremals` (every extremal from the start is fixed by
+  Pontryagin extremals in :mod:`safe_rl.price_of_safety.extremals` (every extremal from the start is fixed by
   one costate direction; for a two-dimensional state a dense fan of them covers every
   candidate), cross-checked by a multi-start multiple-shooting solve
-  (:mod:`safe_rl.time_optimal`, seeded by the fastest extremals and by the safe controller);
+  (:mod:`safe_rl.price_of_safety.time_optimal`, seeded by the fastest extremals and by the safe controller);
   for the double integrator also the closed form; for the pendulum also a rigorous energy
   lower bound (:func:`pendulum_energy_lower_bound`);
 * the same with the torque held for each **decision interval** (the agent decides at 4 Hz):
-  :func:`safe_rl.time_optimal.zero_order_hold_solve`;
+  :func:`safe_rl.price_of_safety.time_optimal.zero_order_hold_solve`;
 * the **best policy of the safe family**: state-dependent ``w`` per decision, by rollout
-  (:mod:`safe_rl.safe_family`), the ceiling for every learner;
+  (:mod:`safe_rl.price_of_safety.safe_family`), the ceiling for every learner;
 * the **best constant parameter** of the family (a batched scan of ``w``, then refinement);
 * the learners' last-trial end-times from training records (``safe-rl bound --records``).
 
 The expensive rows are cached as JSON under ``~/.cache/safe_rl/bounds``
-(:mod:`safe_rl.result_cache`; ``$SAFE_RL_CACHE`` moves it), keyed by everything a row
+(:mod:`safe_rl.price_of_safety.result_cache`; ``$SAFE_RL_CACHE`` moves it), keyed by everything a row
 runs through (the system, the settings, the code and C sources, the versions).
 
 Examples:
-    >>> from safe_rl.bounds import double_integrator_time_optimal
+    >>> from safe_rl.price_of_safety.bounds import double_integrator_time_optimal
     >>> from safe_rl.systems import DoubleIntegrator
     >>> b = double_integrator_time_optimal(DoubleIntegrator(goal_radius=1e-9))
     >>> round(b["to_origin"], 6), round(b["to_goal"], 6)

@@ -22,7 +22,7 @@ times found, with the goal entry located as an event.
 
 Examples:
     >>> from safe_rl.systems import DoubleIntegrator
-    >>> from safe_rl.extremals import time_optimal_by_extremals
+    >>> from safe_rl.price_of_safety.extremals import time_optimal_by_extremals
     >>> r = time_optimal_by_extremals(DoubleIntegrator(), directions=720, horizon=3.0, step=0.01)
     >>> round(r.end_time, 3)  # the exact bang-bang optimum to the goal ball: 1.9296 s
     1.93
@@ -165,8 +165,8 @@ def scan_extremals(system: ControlAffineSystem, directions: torch.Tensor, horizo
 def bang_bang_replay(system: ControlAffineSystem, switch_times: list[float], torques: list[float], horizon: float,
                      *, rtol: float = 1e-11, atol: float = 1e-13, max_step: float = 0.02) -> float:
     """First goal entry under the given bang-bang arcs, the state alone integrated by ``solve_ivp``
-    (:func:`safe_rl.time_optimal.replay_arcs`); ``inf`` if it never enters."""
-    from safe_rl.time_optimal import replay_arcs
+    (:func:`safe_rl.price_of_safety.time_optimal.replay_arcs`); ``inf`` if it never enters."""
+    from safe_rl.price_of_safety.time_optimal import replay_arcs
 
     return replay_arcs(system, [0.0, *switch_times, horizon], torques, rtol=rtol, atol=atol, max_step=max_step)
 

@@ -15,7 +15,7 @@ the same integrator, the safety transform's range and audit), so the time it rep
 achieved, an upper bound on the family's optimum.
 
 Examples:
-    >>> from safe_rl.safe_family import best_family_policy
+    >>> from safe_rl.price_of_safety.safe_family import best_family_policy
     >>> r = best_family_policy("double_integrator", values=5, bases=[0.31])
     >>> r.end_time <= r.base_time
     True

@@ -1,0 +1,11 @@
+"""Running many experiments: what ``safe-rl reproduce`` and ``safe-rl sweep`` both use.
+
+What it owns:
+
+* :mod:`~safe_rl.execution.schedule` — lane-compatible experiments grouped into one env and the
+  groups ordered by a cost model;
+* :mod:`~safe_rl.execution.engine` — the groups run as Ray tasks (local or ``--address``), with
+  checkpoints and resumption;
+* :mod:`~safe_rl.execution.runner` — a planned suite trained and its records written and read
+  (one folder per experiment).
+"""
