@@ -17,6 +17,7 @@ import time
 
 import torch
 
+from safe_rl.integration.clf import DEFAULT_SLACK
 from safe_rl.integration.native import NativeDopri5, NativeRK4
 from safe_rl.systems import Pendulum
 
@@ -45,9 +46,10 @@ def main() -> None:
     p = Pendulum()
     native = p.native_system()
     w = torch.linspace(0.05, 2.0, args.lanes, dtype=torch.float64).unsqueeze(-1) * p.params.u_max
-    kernels = {"rk4 x 40": NativeRK4(native, 0.25, 40),
-               "dopri5 rtol 1e-6, atol 1e-9": NativeDopri5(native, 0.25, rtol=1e-6, atol=1e-9),
-               "dopri5 rtol 1e-3, atol 1e-6 (MATLAB)": NativeDopri5(native, 0.25, rtol=1e-3, atol=1e-6)}
+    slack = DEFAULT_SLACK  # the CLF-aware acceptance, as every env of the pendulum runs it
+    kernels = {"rk4 x 40": NativeRK4(native, 0.25, 40, slack=slack),
+               "dopri5 rtol 1e-6, atol 1e-9": NativeDopri5(native, 0.25, rtol=1e-6, atol=1e-9, slack=slack),
+               "dopri5 rtol 1e-3, atol 1e-6 (MATLAB)": NativeDopri5(native, 0.25, rtol=1e-3, atol=1e-6, slack=slack)}
     for kernel in kernels.values():  # warm-up (the build is cached)
         _run(kernel, p, w, 5)
     base = None

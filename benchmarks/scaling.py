@@ -26,7 +26,7 @@ INTEGRATOR = IntegratorConfig(method="dopri5", rtol=1e-6, atol=1e-9, native=True
 def rate(lanes: int, grid: tuple[int, int], trials: int) -> tuple[float, float]:
     """``(lane-steps/s, first-call seconds)`` of CACLA training on ``lanes`` lanes."""
     cfg = ExperimentConfig(name="scaling", algorithm="cacla", runs=lanes, trials=trials, seed=0,
-                           checkpoint_every=10**6, integrator=INTEGRATOR)
+                           checkpoint_every=10**6, integrator=INTEGRATOR, compile=True)
     cfg.rbf = dataclasses.replace(cfg.rbf, centers=list(grid))
     first = train(cfg, progress=False, max_env_steps=20).seconds
     result = train(cfg, progress=False)

@@ -2,8 +2,8 @@
 
 Runs the shipped config(s) (a lane group if several are named: ``sarsa2+sarsa3`` as in
 ``safe-rl reproduce``) through ``safe_rl.training``'s own loop (``_Run.step``) and times, per
-batched step, the native RK4 interval (inside the compiled graph, as the custom operator calls
-it), the rest of the compiled graph (its kernels and buffers), entering and leaving the graph
+batched step, the native interval (Dormand–Prince or RK4 as the config says, inside the compiled
+graph, as the custom operator calls it), the rest of the compiled graph (its kernels and buffers), entering and leaving the graph
 (dynamo, the AOT wrappers), the eager work around it (the step's random numbers, the one device
 sync) and the loop's own bookkeeping. The minimum over ``--repeats`` blocks of ``--steps``
 steps is printed (the timers add about a microsecond each).
@@ -54,6 +54,7 @@ class Timers:
 def instrument(timers: Timers) -> None:
     """Timers around the interval, the compiled graph's code and the step call (once per process)."""
     timers.wrap(native.NativeRK4, "run", "native")
+    timers.wrap(native.NativeDopri5, "run", "native")
     timers.wrap(CompiledFxGraph, "__call__", "inductor")
     timers.wrap(step_module.TrainingStep, "__call__", "call")
 
@@ -76,7 +77,7 @@ def breakdown(timers: Timers, group: str, steps: int, repeats: int) -> dict[str,
             best = {**timers.seconds, "total": total}
     us = {k: 1e6 * v / steps for k, v in best.items()}
     return {"lanes": run.cfg.runs,
-            "native RK4 interval (safe_rl::native_interval)": us["native"],
+            "native interval (safe_rl::native_interval)": us["native"],
             "the rest of the compiled graph (kernels, buffers)": us["inductor"] - us["native"],
             "entering and leaving the graph (dynamo, AOT wrappers)": us["graph"] - us["inductor"],
             "eager around the graph (random numbers, the one sync)": us["call"] - us["graph"],

@@ -12,7 +12,7 @@ What a system provides (``safe_rl.ControlAffineSystem``): ``f``, ``g``, torque b
 ``register_system`` line makes it available by name to ``make_env``, the transforms, the
 training loop and YAML configs.
 
-    python examples/custom_system.py                 # 8 runs x 150 trials, about a minute
+    python examples/custom_system.py                 # 8 runs x 150 trials, a minute or two
     python examples/custom_system.py --trials 20 --runs 2
 """
 

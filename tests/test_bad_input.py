@@ -500,7 +500,7 @@ def _range_ends(systems):
 
 
 # ---- a long TMPDIR -----------------------------------------------------------------------------------------------
-@pytest.mark.slow
+@pytest.mark.long  # (tens of seconds: the long checks, which CI runs too)
 def test_local_ray_starts_under_a_long_tmpdir(tmp_path):
     """Ray's Unix sockets may not have paths over 107 bytes; a long $TMPDIR made `ray.init` fail
     with a traceback. The sweep runs, its Ray session in a short folder (said in one warning)."""

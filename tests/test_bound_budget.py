@@ -80,7 +80,7 @@ def test_only_systems_outside_the_package_get_a_budget_and_dopri5(user_system):
         pos.price_of_safety(user_system, budget=-1.0)
 
 
-@pytest.mark.slow
+@pytest.mark.long  # (tens of seconds: the long checks, which CI runs too)
 def test_a_user_system_skips_the_cross_check_and_says_so(user_system, capsys):
     assert main(["bound", "--system", user_system, *CHEAP, "--json"]) == 0
     captured = capsys.readouterr()
@@ -129,7 +129,7 @@ def test_a_row_that_raises_is_a_failed_row_saying_why(user_system, monkeypatch, 
     assert "best constant parameter: failed in" in "".join(messages)
 
 
-@pytest.mark.slow
+@pytest.mark.long  # (tens of seconds: the long checks, which CI runs too)
 def test_bound_on_a_two_dimensional_user_system_finishes_in_two_minutes_by_default(user_system, capsys):
     start = time.perf_counter()
     assert main(["bound", "--system", "my_module:SpringMass", "--json"]) == 0

@@ -119,7 +119,7 @@ def test_bad_duration():
         Integrator(p.closed_loop, None, 0.0)
 
 
-@pytest.mark.slow
+@pytest.mark.long  # (tens of seconds: the long checks, which CI runs too)
 def test_taper_changes_end_times_by_milliseconds_only():
     """The tapered law (default) against the paper's hard switch at M = 2, tight scipy solves."""
     for f in (0.5, 1.0):

@@ -102,7 +102,7 @@ def test_result_cache_is_private_atomic_and_ignores_bad_entries(tmp_path):
     assert not list(cache.folder.glob(".tmp-*"))
 
 
-@pytest.mark.slow
+@pytest.mark.long  # (tens of seconds: the long checks, which CI runs too)
 def test_bound_cli_json_is_one_standard_object(capsys, tmp_path):
     np.savez(tmp_path / "records.npz", end_time=np.array([[5.0, 3.0], [5.0, 2.5]]))
     args = ["bound", "--system", "double_integrator", "--grid", "6", "--directions", "720", "--family-values", "3",

@@ -152,7 +152,7 @@ def test_tiny_sweep_on_local_ray_tabulates_every_point(tmp_path, capsys):
     assert "other points" in capsys.readouterr().err
 
 
-@pytest.mark.slow
+@pytest.mark.long  # (tens of seconds: the long checks, which CI runs too)
 def test_sweep_resumes_after_kill_9_with_finished_points_unchanged(tmp_path):
     """kill -9 of the driver: Ray ends its tasks (no orphan writes on), --resume trains only the rest."""
     path = _sweep(tmp_path, "overrides: {runs: 2, trials: 16, checkpoint_every: 1, integrator.compile: false, compile: false}\n"

@@ -190,7 +190,7 @@ def test_the_blended_filter_is_continuous_where_the_cart_turns():
     assert blended.diff().abs().max() < 0.05
 
 
-@pytest.mark.slow
+@pytest.mark.long  # (tens of seconds: the long checks, which CI runs too)
 def test_filtered_cart_pole_under_random_forces_keeps_the_clf_with_dopri5():
     """The measurement the docs quote: uniform random forces, 32 lanes x 60 steps, the env's dopri5."""
     env = make_env("cart_pole", num_envs=32, action="torque", safety_filter=0.0)

@@ -88,7 +88,7 @@ def test_the_search_keeps_the_import_path_rules(beside, tmp_path):
             load_experiment(beside / "bad.yaml")
 
 
-@pytest.mark.slow
+@pytest.mark.long  # (tens of seconds: the long checks, which CI runs too)
 def test_a_sweep_trains_it_on_ray_workers(beside, tmp_path, capsys):
     (beside / "sweep.yaml").write_text("base: exp.yaml\nvary: {gamma: [0.5]}\n")
     out = tmp_path / "elsewhere" / "sweep"

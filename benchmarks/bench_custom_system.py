@@ -1,0 +1,56 @@
+"""A system written only in torch against the native pendulum: lane-steps per second, one run.
+
+CACLA on ``examples/custom_system.py``'s spring–mass (no C closed loop: the default Dormand–Prince
+in torch, which a run of ``AUTO_COMPILE_TRIALS`` trials or more compiles by itself) and on the
+pendulum with Table 1's native Dormand–Prince, both at ``--runs`` lanes with the step compiled,
+one thread; the first call (compiles) is timed apart and the ratio printed:
+
+    python benchmarks/bench_custom_system.py [--runs 20] [--trials 60]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import torch
+
+from safe_rl.integration.integrator import IntegratorConfig
+from safe_rl.training import ExperimentConfig, train
+from safe_rl.training.config import CaclaConfig, RBFConfig
+from safe_rl.training.loop import AUTO_COMPILE_TRIALS
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "examples"))
+import custom_system  # noqa: E402,F401  (registers "spring_mass")
+
+
+def rate(cfg: ExperimentConfig) -> tuple[float, float]:
+    """``(lane-steps/s, first-call seconds)``."""
+    first = train(cfg, progress=False, max_env_steps=20).seconds
+    result = train(cfg, progress=False)
+    return result.lane_steps / result.seconds, first
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--runs", type=int, default=20)
+    parser.add_argument("--trials", type=int, default=60, help=f"(>= {AUTO_COMPILE_TRIALS} compiles the torch interval)")
+    args = parser.parse_args(argv)
+    torch.set_num_threads(1)
+    spring = ExperimentConfig(name="spring_mass", algorithm="cacla", system="spring_mass", runs=args.runs,
+                              trials=args.trials, gamma=0.9, seed=0, checkpoint_every=10**9, compile=True,
+                              rbf=RBFConfig(centers=[15, 15]), cacla=CaclaConfig(sigma_start=1.0, actor_init=1.0),
+                              integrator=IntegratorConfig())
+    pendulum = ExperimentConfig(name="pendulum", algorithm="cacla", runs=args.runs, trials=max(10, args.trials // 3),
+                                seed=0, checkpoint_every=10**9, compile=True,
+                                integrator=IntegratorConfig(method="dopri5", rtol=1e-6, atol=1e-9, native=True))
+    spring_rate, spring_first = rate(spring)
+    pendulum_rate, pendulum_first = rate(pendulum)
+    print(f"spring_mass (torch only), {args.runs} lanes: {spring_rate:9.0f} lane-steps/s (first call {spring_first:.1f} s)")
+    print(f"pendulum (native),        {args.runs} lanes: {pendulum_rate:9.0f} lane-steps/s (first call {pendulum_first:.1f} s)")
+    print(f"ratio: {spring_rate / pendulum_rate:.2f}x the native pendulum (one thread)")
+
+
+if __name__ == "__main__":
+    main()
