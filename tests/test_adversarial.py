@@ -2,7 +2,7 @@
 
 The claim under test: in parameter mode every action keeps ``L`` from rising (beyond the audit's
 tolerance) from any state of the start's level set, and in filtered torque mode wherever the filter
-is feasible. A small budget runs in the quick suite; ``slow`` runs a larger one, ``long`` the
+is feasible. A small budget runs in the quick suite; the ``long`` checks run a larger one and the
 largest. Every combination is one the claim covers (the cart-pole's default force bound is proved
 to leave no state of its level set without an admissible force,
 :mod:`safe_rl.systems.cart_pole_feasibility`). Counts of violations and of ``filter_infeasible``
@@ -99,7 +99,7 @@ def test_no_lyapunov_rise_under_any_adversary(system, mode, start):
     assert violations == 0
 
 
-@pytest.mark.slow
+@pytest.mark.long  # (a larger budget per case: with the long checks, which CI runs too)
 @pytest.mark.parametrize("system,mode,start", CASES)
 def test_no_lyapunov_rise_under_any_adversary_long(system, mode, start):
     # the cart-pole's filtered torque runs the eager dopri5, whose cost is its step attempts, not its

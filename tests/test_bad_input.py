@@ -211,6 +211,7 @@ def _records_variants(tmp_path):
     ]
 
 
+@pytest.mark.slow
 def test_bad_records_are_one_line_errors(tmp_path, capsys):
     cases = _records_variants(tmp_path)
     for i, (name, write) in enumerate(cases):

@@ -109,6 +109,7 @@ def test_bound_cli_refuses_bad_records_before_computing(capsys, tmp_path):
         assert needle in err and err.count("\n") == 1
 
 
+@pytest.mark.slow
 def test_multiple_shooting_finds_the_double_integrator_optimum():
     """Seeded by a safe controller 50 % slower, the solve lands on the exact bang-bang time."""
     from safe_rl.price_of_safety.time_optimal import minimum_time_solve, replay_entry_time

@@ -80,7 +80,7 @@ def _shipped_pendulum_integrators() -> dict[str, IntegratorConfig]:
 
 @pytest.mark.parametrize("name", list(INTEGRATORS) + list(_shipped_pendulum_integrators()))
 def test_no_rise_from_the_stiff_band_above_the_top_energy(name):
-    """Under the plain error control, 111 of 49 152 such lane-steps rose past the tolerance."""
+    """Under the plain error control such lane-steps rise past the tolerance (the test below)."""
     integrator = INTEGRATORS.get(name) or _shipped_pendulum_integrators().get(name)
     env = safe_rl.make_env("pendulum", num_envs=2048, integrator=integrator)
     p = env.base_env.system
@@ -193,8 +193,8 @@ def test_the_slack_is_tied_to_the_audit_tolerance():
 
 
 def test_training_accepts_matlabs_tolerances_and_counts_no_violation(tmp_path):
-    """MATLAB's ode45 defaults (rtol 1e-3, atol 1e-6): once refused for training because the plain
-    error control let L rise in 2-5 % of the steps; now the acceptance keeps it within bounds."""
+    """MATLAB's ode45 defaults (rtol 1e-3, atol 1e-6): the plain error control lets L rise there
+    (the test above); the acceptance keeps it within its allowance, so training takes them."""
     path = tmp_path / "loose.yaml"
     path.write_text("name: loose\nalgorithm: cacla\nruns: 4\ntrials: 3\nseed: 5\ncompile: false\n"
                     "integrator:\n  method: dopri5\n  rtol: 1.0e-3\n  atol: 1.0e-6\n  native: true\n")

@@ -23,10 +23,12 @@ def test_the_docs_site_builds_without_warnings(tmp_path):
                                                                               "PATH": "/usr/bin:/bin"})
     assert res.returncode == 0, res.stderr[-3000:]
     assert "WARNING" not in res.stderr, res.stderr[-3000:]
-    for page in ("index.html", "reproduction/index.html", "api/index.html", "sweeps/index.html"):
+    for page in ("index.html", "reproduction/index.html", "api/index.html", "sweeps/index.html", "config/index.html"):
         assert (tmp_path / "site" / page).stat().st_size > 0, page
     api = (tmp_path / "site" / "api" / "index.html").read_text()
     assert "RBFNetwork" in api and "CACLALoss" in api and "run_sweep" in api
+    assert "check_system" in api and "ConstrainedEnv" in api and "descent_allowance" in api
+    assert "lyapunov_slack" in (tmp_path / "site" / "config" / "index.html").read_text()
 
 
 def test_every_path_and_command_the_docs_name_exists():

@@ -102,7 +102,7 @@ def test_wrong_action_shape_is_an_error():
         env.step(td.set("action", torch.ones(2, 3, dtype=torch.float64)))
 
 
-@pytest.mark.parametrize("batched", [SerialEnv, ParallelEnv])
+@pytest.mark.parametrize("batched", [SerialEnv, pytest.param(ParallelEnv, marks=pytest.mark.slow)])
 def test_inside_serial_and_parallel(batched):
     env = batched(2, lambda: safe_rl.make_env("pendulum", num_envs=2))
     try:

@@ -82,6 +82,7 @@ def test_console_script_help_and_bad_input():
     assert bad.returncode == 2 and "substeps" in bad.stderr and "Traceback" not in bad.stderr
 
 
+@pytest.mark.slow
 def test_reproduce_quick_writes_table_and_figures(tmp_path):
     """`safe-rl reproduce --quick` end to end: every artefact, zero violations."""
     out = tmp_path / "rep"

@@ -54,6 +54,7 @@ def test_bang_bang_replay_misses_when_the_switch_is_wrong():
     assert math.isinf(bang_bang_replay(di, [r.switch_times[0] + 0.3], r.torques, 3.0))
 
 
+@pytest.mark.slow
 def test_hold_optimum_is_never_below_the_continuous_one():
     di = DoubleIntegrator()
     r = time_optimal_by_extremals(di, directions=720, horizon=3.0)

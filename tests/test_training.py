@@ -172,7 +172,7 @@ def test_cli_config_error_is_one_line_exit_2(tmp_path):
     assert "Traceback" not in out.stderr
 
 
-@pytest.mark.slow
+@pytest.mark.long  # (tens of seconds: the long checks, which CI runs too)
 def test_kill_9_then_resume_gives_the_uninterrupted_result(tmp_path):
     cfg_path = tmp_path / "exp.yaml"
     cfg_path.write_text("name: k9\nalgorithm: sarsa\nruns: 2\ntrials: 20\nseed: 4\ncheckpoint_every: 2\n"

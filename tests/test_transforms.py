@@ -51,7 +51,7 @@ def test_single_env_specs_alone_and_with_counters(extra):
     check_env_specs(constrained(3, *extra, StepCounter(), RewardSum()))
 
 
-@pytest.mark.parametrize("batched", [SerialEnv, ParallelEnv])
+@pytest.mark.parametrize("batched", [SerialEnv, pytest.param(ParallelEnv, marks=pytest.mark.slow)])
 @pytest.mark.parametrize("discrete", [False, True])
 def test_serial_and_parallel(batched, discrete):
     def make():
@@ -175,6 +175,7 @@ def test_zero_violations_for_any_action_from_any_state(lanes, method):
     assert (out["lyapunov_decrease"][outside_goal] > -1e-9).all()
 
 
+@pytest.mark.slow
 def test_adversarial_policy_over_whole_trials():
     """An agent that flips between garbage and extremes for 300 steps never breaks the constraint."""
     env = constrained(8, integrator=IntegratorConfig(method="rk4"))
