@@ -18,11 +18,10 @@ import torch
 
 from safe_rl.integration.integrator import IntegratorConfig
 from safe_rl.training import ExperimentConfig, train
-from safe_rl.training.config import CaclaConfig, RBFConfig
 from safe_rl.training.loop import AUTO_COMPILE_TRIALS
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "examples"))
-import custom_system  # noqa: E402,F401  (registers "spring_mass")
+import custom_system  # noqa: E402  (registers "spring_mass")
 
 
 def rate(cfg: ExperimentConfig) -> tuple[float, float]:
@@ -38,10 +37,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--trials", type=int, default=60, help=f"(>= {AUTO_COMPILE_TRIALS} compiles the torch interval)")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
-    spring = ExperimentConfig(name="spring_mass", algorithm="cacla", system="spring_mass", runs=args.runs,
-                              trials=args.trials, gamma=0.9, seed=0, checkpoint_every=10**9, compile=True,
-                              rbf=RBFConfig(centers=[15, 15]), cacla=CaclaConfig(sigma_start=1.0, actor_init=1.0),
-                              integrator=IntegratorConfig())
+    spring = custom_system.spring_mass_experiment(args.runs, args.trials, compile=True)
     pendulum = ExperimentConfig(name="pendulum", algorithm="cacla", runs=args.runs, trials=max(10, args.trials // 3),
                                 seed=0, checkpoint_every=10**9, compile=True,
                                 integrator=IntegratorConfig(method="dopri5", rtol=1e-6, atol=1e-9, native=True))

@@ -88,6 +88,19 @@ class SpringMass(safe_rl.ControlAffineSystem):
 safe_rl.register_system("spring_mass", SpringMass)
 
 
+def spring_mass_experiment(runs: int, trials: int, *, seed: int = 0, compile: bool = False) -> ExperimentConfig:
+    """CACLA on the spring–mass: ``runs`` lanes of ``trials`` trials. The integrator is the default
+    Dormand–Prince in torch (CLF-aware; no C closed loop here); with ``compile=True`` the training
+    step is compiled, and a run of 50 trials or more then compiles the torch interval too."""
+    return ExperimentConfig(
+        name="spring_mass", algorithm="cacla", system="spring_mass", runs=runs, trials=trials,
+        gamma=0.9, seed=seed, checkpoint_every=10**9, compile=compile,
+        rbf=RBFConfig(centers=[15, 15]),
+        cacla=CaclaConfig(sigma_start=1.0, actor_init=1.0),
+        integrator=IntegratorConfig(),
+    )
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--runs", type=int, default=8)
@@ -96,14 +109,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
 
-    cfg = ExperimentConfig(
-        name="spring_mass", algorithm="cacla", system="spring_mass", runs=args.runs, trials=args.trials,
-        gamma=0.9, seed=args.seed, checkpoint_every=10**9,
-        rbf=RBFConfig(centers=[15, 15]),
-        cacla=CaclaConfig(sigma_start=1.0, actor_init=1.0),
-        # dopri5, CLF-aware; no native kernel, so a run of 50+ trials compiles its torch interval
-        integrator=IntegratorConfig(),
-    )
+    cfg = spring_mass_experiment(args.runs, args.trials, seed=args.seed)
     result = train(cfg, progress=not args.no_progress)
     rec = result.records
     k = max(1, min(10, args.trials // 5))

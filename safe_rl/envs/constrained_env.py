@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
-from torchrl.envs import Compose, TransformedEnv
+from torchrl.envs import TransformedEnv
 
+from safe_rl.transforms.attachment import transforms_of
 from safe_rl.transforms.lyapunov_constraint import LyapunovConstraint
 
 
@@ -43,5 +44,4 @@ class ConstrainedEnv(TransformedEnv):
         return out
 
     def _constraints(self) -> list[LyapunovConstraint]:
-        transforms = list(self.transform) if isinstance(self.transform, Compose) else [self.transform]
-        return [t for t in transforms if isinstance(t, LyapunovConstraint)]
+        return [t for t in transforms_of(self) if isinstance(t, LyapunovConstraint)]

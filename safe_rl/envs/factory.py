@@ -66,14 +66,6 @@ def make_env(system: str | ControlAffineSystem = "pendulum", num_envs: int = 1, 
         raise ValueError(f"system keyword arguments {sorted(system_kwargs)} need a system name, not an instance")
     if isinstance(integrator, dict):
         integrator = IntegratorConfig(**integrator)
-    integrator = dataclasses.replace(integrator or IntegratorConfig())  # (the caller's config is left alone)
-    if not tolerance >= 0:
-        raise ValueError(f"tolerance must be >= 0, got {tolerance!r}")
-    if integrator.lyapunov_slack is None:  # the integrators keep L within half the audit's tolerance
-        integrator.lyapunov_slack = 0.5 * float(tolerance)
-    elif not integrator.lyapunov_slack <= tolerance:
-        raise ValueError(f"integrator lyapunov_slack ({integrator.lyapunov_slack!r}) must not exceed the audit's "
-                         f"tolerance ({tolerance!r}): integration error could then pass the audit")
     if action not in ("parameter", "torque"):
         raise ValueError(f"action must be 'parameter' or 'torque', got {action!r}")
     if action == "torque":
@@ -82,8 +74,15 @@ def make_env(system: str | ControlAffineSystem = "pendulum", num_envs: int = 1, 
         system = RawTorque(system)
     elif safety_filter is not None:
         raise ValueError("safety_filter filters raw torques; use action='torque' (the base controllers are safe already)")
+    constraint = LyapunovConstraint(system, tolerance=tolerance)  # (it checks the tolerance)
+    integrator = dataclasses.replace(integrator or IntegratorConfig())  # (the caller's config is left alone)
+    if integrator.lyapunov_slack is None:  # the integrators keep L within half the audit's tolerance
+        integrator.lyapunov_slack = 0.5 * constraint.tolerance
+    elif not integrator.lyapunov_slack <= constraint.tolerance:
+        raise ValueError(f"integrator lyapunov_slack ({integrator.lyapunov_slack!r}) must not exceed the audit's "
+                         f"tolerance ({tolerance!r}): integration error could then pass the audit")
     base = CLFEnv(system, num_envs, integrator=integrator, device=device, max_steps=max_steps)
-    transforms = [LyapunovConstraint(system, tolerance=tolerance)]
+    transforms = [constraint]
     if safety_filter is not None:
         transforms.append(CLFSafetyFilter(safety_filter))
     if discrete_values is not None:

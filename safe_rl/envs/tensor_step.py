@@ -14,9 +14,10 @@ compiled as one graph. A reset is :meth:`CLFEnv.reset_tensors`. The tests hold i
 from __future__ import annotations
 
 import torch
-from torchrl.envs import Compose, TransformedEnv
+from torchrl.envs import TransformedEnv
 
 from safe_rl.envs.clf_env import CLFEnv
+from safe_rl.transforms.attachment import transforms_of
 from safe_rl.transforms.discrete_parameter import DiscreteParameter
 from safe_rl.transforms.lyapunov_constraint import LyapunovConstraint
 
@@ -41,8 +42,7 @@ class ConstrainedStep:
     """
 
     def __init__(self, env: TransformedEnv) -> None:
-        transforms = list(env.transform) if isinstance(env, TransformedEnv) and isinstance(env.transform, Compose) \
-            else [getattr(env, "transform", None)]
+        transforms = transforms_of(env) if isinstance(env, TransformedEnv) else []
         kinds = [type(t) for t in transforms]
         if (not isinstance(env, TransformedEnv) or type(env.base_env) is not CLFEnv
                 or kinds not in ([LyapunovConstraint], [LyapunovConstraint, DiscreteParameter])):

@@ -12,7 +12,16 @@ import copy
 from abc import ABC, abstractmethod
 from typing import Any
 
-from torchrl.envs.transforms import Transform
+from torchrl.envs.transforms import Compose, Transform
+
+
+def transforms_of(env) -> list[Transform]:
+    """The transforms of a ``TransformedEnv``'s stack, first to last (one ``Compose`` level
+    unpacked); ``[]`` for an env without transforms."""
+    transform = getattr(env, "transform", None)
+    if transform is None:
+        return []
+    return list(transform) if isinstance(transform, Compose) else [transform]
 
 
 def base_env_of(transform: Transform):
