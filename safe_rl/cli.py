@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
 import math
@@ -221,33 +222,65 @@ def _make_logger(kind: str, name: str, folder):
 def _reproduce(args: argparse.Namespace) -> int:
     from safe_rl.reproduction import reproduce
 
-    summary = reproduce(args.config, args.out, quick=args.quick, resume=args.resume, workers=args.workers,
-                        progress=not args.no_progress, address=args.address)
-    out = Path(args.out)
-    print((out / "table1.md").read_text(), end="")
+    from safe_rl.execution.storage import Storage
+
+    out = Storage(args.out)
+    with _ray_lines_to_stderr():
+        summary = reproduce(args.config, out, quick=args.quick, resume=args.resume, workers=args.workers,
+                            progress=not args.no_progress, address=args.address, node_wait=args.node_wait)
+    print((out.local / "table1.md").read_text(), end="")
     print(f"training {summary['train_seconds']:.1f} s (this call {summary['train_seconds_this_call']:.1f} s), "
           f"total of this call {summary['total_seconds']:.1f} s; "
           f"wrote {out}/table1.csv, table1.md, fig2.png, fig3.png, fig4.png")
     return 0
 
 
+def _search(args: argparse.Namespace) -> int:
+    """``safe-rl sweep`` of a file with a ``search:`` section: Ray Tune samples its configs."""
+    from safe_rl.sweeps.search import run_search
+    from safe_rl.sweeps.search_spec import load_search
+
+    if args.resume:
+        raise ValueError(f"--resume: {args.sweep} is a search, and a search does not resume (Tune would train every "
+                         "unfinished sample again from its first trial); run it into a new folder")
+    spec = load_search(args.sweep)
+    if not args.no_check and _quick_check([spec.base]):
+        return 1
+    with _ray_lines_to_stderr():
+        out = run_search(spec, args.out, address=args.address, workers=args.workers, progress=not args.no_progress)
+    folder = Path(args.out)
+    if args.json:
+        print(json.dumps(out, allow_nan=False))
+    else:
+        print((folder / "search.md").read_text(), end="")
+        print(f"{len(out['rows'])} samples; wrote {folder}/search.csv, search.md, best.yaml and the records of each "
+              "sample trained to the end")
+    return 0
+
+
 def _sweep(args: argparse.Namespace) -> int:
     from safe_rl.execution.engine import check_workers
     from safe_rl.sweeps import run_sweep
+    from safe_rl.sweeps.search_spec import is_search
 
     check_workers(args.workers)
+    if is_search(args.sweep):
+        return _search(args)
     if not args.no_check:
         from safe_rl.sweeps.spec import load_sweep
 
         if _quick_check([p.config for p in load_sweep(args.sweep).points]):
             return 1
-    rows = run_sweep(args.sweep, args.out, resume=args.resume, address=args.address, workers=args.workers,
-                     progress=not args.no_progress)
-    out = Path(args.out)
+    from safe_rl.execution.storage import Storage
+
+    out = Storage(args.out)
+    with _ray_lines_to_stderr():
+        rows = run_sweep(args.sweep, out, resume=args.resume, address=args.address, workers=args.workers,
+                         progress=not args.no_progress, node_wait=args.node_wait)
     if args.json:
         print(json.dumps([{k: v for k, v in r.items() if k != "curve"} for r in rows], allow_nan=False))
     else:
-        print((out / "summary.md").read_text(), end="")
+        print((out.local / "summary.md").read_text(), end="")
         print(f"{len(rows)} points; wrote {out}/summary.csv, summary.md, effects.png and each point's records")
     return 0
 
@@ -404,28 +437,35 @@ def build_parser() -> argparse.ArgumentParser:
 
     rp = sub.add_parser("reproduce", help="the paper's Table 1 and Figures 2-4")
     rp.add_argument("--config", default="configs/table1.yaml", help="suite file naming the experiments")
-    rp.add_argument("--out", default="out/reproduction", help="output folder")
+    rp.add_argument("--out", default="out/reproduction",
+                    help="output folder, or a storage URI every node reaches (file://, s3://, gs://, ...)")
     rp.add_argument("--quick", action="store_true", help="a few runs x a few trials of each (smoke test)")
     rp.add_argument("--resume", action="store_true", help="continue each experiment from its checkpoint")
     rp.add_argument("--workers", type=int, default=None, help="cores of the local Ray (default: all)")
     rp.add_argument("--address", default=None, metavar="ADDR",
                     help="join a running Ray cluster (e.g. auto or ray://host:10001) instead of a local one")
     rp.add_argument("--no-progress", action="store_true", help="no progress bars")
+    _cluster_options(rp)
     rp.set_defaults(func=_reproduce)
 
     sw = sub.add_parser("sweep", help="train every point of a sweep file on Ray, then tabulate",
                         description="Train every point of a sweep (a base config plus vary/grid/random over dotted "
-                                    "keys) as Ray tasks; a killed sweep continues with --resume.")
+                                    "keys) as Ray tasks; a killed sweep continues with --resume. A file with a "
+                                    "search: section instead has Ray Tune sample the configs (random or Optuna, "
+                                    "ASHA stopping poor samples early; it does not resume).")
     sw.add_argument("sweep", help="sweep file, e.g. configs/sweeps/smoke.yaml")
-    sw.add_argument("--out", required=True, help="output folder (one folder per point, summary.csv/.md, effects.png)")
+    sw.add_argument("--out", required=True, help="output folder, or a storage URI every node reaches (file://, "
+                    "s3://, gs://, ...): one folder per point, summary.csv/.md, effects.png")
     sw.add_argument("--resume", action="store_true", help="continue the sweep in --out; finished points stay as they are")
     sw.add_argument("--address", default=None, metavar="ADDR",
                     help="join a running Ray cluster (e.g. auto or ray://host:10001) instead of a local one")
     sw.add_argument("--workers", type=int, default=None, help="cores of the local Ray (default: all)")
     sw.add_argument("--no-progress", action="store_true", help="no progress bars")
-    sw.add_argument("--json", action="store_true", help="print the rows as one JSON list")
+    sw.add_argument("--json", action="store_true",
+                    help="print the rows as one JSON list (a search: one JSON object with its rows, best and savings)")
     sw.add_argument("--no-check", action="store_true",
                     help="skip the quick check of each point's system before training (see safe-rl check)")
+    _cluster_options(sw)
     sw.set_defaults(func=_sweep)
 
     ck = sub.add_parser("check", help="try to falsify a system's CLF conditions before training",
@@ -475,9 +515,44 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+@contextlib.contextmanager
+def _ray_lines_to_stderr():
+    """Ray prints its workers' and nodes' lines (e.g. a task retried after its node died) on
+    stdout: while a command runs on Ray they go to stderr, and Ray is disconnected before the
+    command prints, so that stdout holds only its result."""
+    with contextlib.redirect_stdout(sys.stderr):
+        try:
+            yield
+        finally:
+            ray = sys.modules.get("ray")
+            if ray is not None and ray.is_initialized():
+                ray.shutdown()
+
+
+def _seconds(text: str) -> float:
+    """A positive, finite number of seconds (argparse reports anything else as a usage error)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number of seconds, got {text!r}") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"expected a positive, finite number of seconds, got {text!r}")
+    return value
+
+
+def _cluster_options(parser: argparse.ArgumentParser) -> None:
+    """The options of a command that runs groups on a Ray cluster."""
+    from safe_rl.execution.faults import NODE_WAIT_SECONDS
+
+    parser.add_argument("--node-wait", type=_seconds, default=NODE_WAIT_SECONDS, metavar="SECONDS",
+                        help="how long unfinished groups may wait for a live node with a CPU before the run "
+                             f"stops with a list of what is unfinished (default {NODE_WAIT_SECONDS:g})")
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the console script; returns the exit status."""
     from safe_rl.errors import CheckpointError, NonFiniteStateError
+    from safe_rl.execution.faults import ClusterError
 
     args = build_parser().parse_args(argv)
     if args.threads < 1:
@@ -491,7 +566,7 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, CheckpointError) as err:  # ConfigError is a ValueError
         print(f"safe-rl: error: {err}", file=sys.stderr)
         return 2
-    except NonFiniteStateError as err:  # not the user's input: the run itself went wrong
+    except (NonFiniteStateError, ClusterError) as err:  # not the user's input: the run itself went wrong
         print(f"safe-rl: error: {err}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:

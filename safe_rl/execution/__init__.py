@@ -6,6 +6,9 @@ What it owns:
   groups ordered by a cost model;
 * :mod:`~safe_rl.execution.engine` — the groups run as Ray tasks (local or ``--address``), with
   checkpoints and resumption;
+* :mod:`~safe_rl.execution.faults` — what a run on a cluster survives (a lost node, no capacity
+  left) and the error naming what it could not finish;
+* :mod:`~safe_rl.execution.storage` — ``--out`` as a folder or a URI every node reaches;
 * :mod:`~safe_rl.execution.runner` — a planned suite trained and its records written and read
   (one folder per experiment).
 """

@@ -11,10 +11,17 @@ Ray runs locally by default (``ray.init`` with this machine's cores: nothing to 
 ``$TMPDIR`` too long for Ray's Unix socket paths moves its sessions to a short folder under
 ``/tmp``, with a warning); ``address`` joins a running cluster (``"auto"`` or
 ``"ray://host:10001"``). If the driver is killed, Ray ends its tasks with it, so a ``--resume``
-never races an orphaned worker on the same checkpoint. Progress and per-trial metrics (the recent
-end-time, violations and corrections of each group, as a TorchRL-style logger inside the task
-sees them) reach the driver through a small Ray actor that every task updates; the driver shows
-them on the progress bars.
+never races an orphaned worker on the same checkpoint.
+
+A group whose node (or worker process) dies is started again by Ray on another node and resumes
+from its last checkpoint (so the checkpoints must lie on storage every node reaches, see
+:mod:`safe_rl.execution.storage`); its records equal an uninterrupted run's. What else it
+survives, and the error that names what it could not finish: :mod:`safe_rl.execution.faults`.
+
+Progress and per-trial metrics (the recent end-time, violations and corrections of each group, as
+a TorchRL-style logger inside the task sees them) reach the driver through a small Ray actor on
+the driver's node, which every task updates and which counts each group's attempts; the driver
+shows them on the progress bars.
 """
 
 from __future__ import annotations
@@ -23,11 +30,15 @@ import logging
 import math
 import os
 import sys
+import tempfile
 import time
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Sequence
 
+from safe_rl.execution.faults import NODE_WAIT_SECONDS, RETRIES, ClusterError
+from safe_rl.execution.storage import Storage
 from safe_rl.training.config import ExperimentConfig
 from safe_rl.training.lane_groups import group_name, merged_config
 from safe_rl.training.records import TrialRecords
@@ -48,6 +59,9 @@ class MemberResult:
     env_steps: int
     lane_steps: int
     trained_with: str  # the group's name
+    node: str = ""  # the Ray node id of the attempt that finished
+    attempt: int = 1  # 1, or more after the group's node died and Ray started it again
+    resumed_from: int = 0  # trials the finishing attempt found in its checkpoint
 
 
 def connect(address: str | None = None, cpus: int | None = None) -> dict:
@@ -75,8 +89,9 @@ def connect(address: str | None = None, cpus: int | None = None) -> dict:
             temp_dir = _short_ray_temp_dir()
             if temp_dir is not None:
                 kwargs["_temp_dir"] = temp_dir
+            # "local": a Ray of this process's own, never a cluster `ray start` left on this machine;
             # a small object store: results are a few MB of records
-            ray.init(num_cpus=cores, object_store_memory=100 * 1024**2, **kwargs)
+            ray.init(address="local", num_cpus=cores, object_store_memory=100 * 1024**2, **kwargs)
     return ray.cluster_resources()
 
 
@@ -162,15 +177,23 @@ def _check_reachable(address: str, seconds: float = 5.0) -> None:
         raise ValueError(f"--address {address}: no Ray cluster answers there ({err.strerror or err})") from None
 
 
-def _progress_actor():
+def _coordinator():
+    """The actor every task reports to, pinned to the driver's node (a worker node may be lost)."""
     import ray
+    from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
     @ray.remote(num_cpus=0)
-    class Progress:
-        """``name → (done, total)`` trials of every running group."""
+    class Coordinator:
+        """``name → (done, total, metrics)`` of every running group, and each group's attempts."""
 
         def __init__(self) -> None:
             self.state: dict[str, tuple[int, int, dict]] = {}
+            self.attempts: dict[str, int] = {}
+
+        def begin(self, name: str) -> int:
+            """Count an attempt of group ``name``; returns its number (2 and up: a retry)."""
+            self.attempts[name] = self.attempts.get(name, 0) + 1
+            return self.attempts[name]
 
         def update(self, name: str, done: int, total: int, metrics: dict) -> None:
             self.state[name] = (done, total, metrics)
@@ -178,7 +201,8 @@ def _progress_actor():
         def snapshot(self) -> dict[str, tuple[int, int, dict]]:
             return dict(self.state)
 
-    return Progress.remote()
+    here = NodeAffinitySchedulingStrategy(node_id=ray.get_runtime_context().get_node_id(), soft=False)
+    return Coordinator.options(scheduling_strategy=here).remote()
 
 
 class TrialMetrics:
@@ -207,26 +231,77 @@ class TrialMetrics:
 
 
 def train_group(group: Sequence[ExperimentConfig], checkpoint: Path, *, resume: bool, device: str,
-                progress: Callable[[int, int], None] | bool = False, logger=None) -> list[MemberResult]:
-    """Train one group in this process (what a task runs); resumes from ``checkpoint`` if asked."""
+                progress: Callable[[int, int], None] | bool = False, logger=None,
+                storage: Storage | None = None) -> list[MemberResult]:
+    """Train one group in this process (what a task runs); resumes from ``checkpoint`` if asked
+    and it exists. With a URI ``storage``, the checkpoint is fetched from it first and every
+    checkpoint written is pushed to it."""
     from safe_rl.training.loop import train_lanes
 
     checkpoint.parent.mkdir(parents=True, exist_ok=True)
-    results = train_lanes(list(group), device=device, checkpoint=checkpoint,
-                          resume=resume and checkpoint.is_file(), progress=progress, logger=logger)
-    return [MemberResult(r.config, r.records, r.seconds, r.env_steps, r.lane_steps, group_name(group))
-            for r in results]
+    found = storage.fetch(checkpoint) if storage is not None else checkpoint.is_file()
+    push = storage.push if storage is not None and storage.remote else None
+    results = train_lanes(list(group), device=device, checkpoint=checkpoint, resume=resume and found,
+                          progress=progress, logger=logger, on_checkpoint=push)
+    return [MemberResult(r.config, r.records, r.seconds, r.env_steps, r.lane_steps, group_name(group),
+                         resumed_from=r.resumed_from) for r in results]
 
 
-def _task(group, checkpoint: str, resume: bool, device: str, progress, driver_path: list[str],
-          systems: dict[str, bytes]) -> list[MemberResult]:
+def _task(group, checkpoint: str, resume: bool, device: str, coordinator, driver_path: list[str],
+          systems: dict[str, bytes], storage_uri: str | None) -> list[MemberResult]:
     """The body of a Ray task: the driver's import path and plug-in systems, one thread, train.
 
-    ``systems`` holds the driver's registered factories, pickled: they are unpickled only once
-    the driver's import path is in place (a factory from a module beside the driver's script
-    imports then); one that still cannot be is left to :func:`~safe_rl.systems.registry.resolve_system`.
+    ``checkpoint`` is a path, or with ``storage_uri`` a path relative to it: the task then works
+    on a temporary folder of its node, fetching and pushing the checkpoint (see :mod:`.storage`).
+    A retry (Ray starts the task again after its node died) resumes from the group's checkpoint
+    whatever ``resume`` says: the first attempt wrote it in this run.
+
+    ``driver_path`` and ``systems`` come from :func:`worker_context`.
     """
+    import ray
     import torch
+
+    prepare_worker(driver_path, systems)
+    torch.set_num_threads(1)
+    name = group_name(group)
+    attempt = ray.get(coordinator.begin.remote(name))
+    total = merged_config(group).runs * merged_config(group).trials
+    last = [0.0]
+    metrics = TrialMetrics()
+
+    def report(done: int, total_: int) -> None:
+        now = time.monotonic()
+        if now - last[0] >= PROGRESS_SECONDS or done == total_:
+            last[0] = now
+            coordinator.update.remote(name, done, total_, metrics.as_dict())
+
+    coordinator.update.remote(name, 0, total, metrics.as_dict())
+    with tempfile.TemporaryDirectory(prefix="safe_rl-task-") as scratch:
+        storage = Storage(storage_uri, local=scratch) if storage_uri is not None else None
+        path = storage.local / checkpoint if storage is not None else Path(checkpoint)
+        results = train_group(group, path, resume=resume or attempt > 1, device=device, progress=report,
+                              logger=metrics, storage=storage)
+    node = ray.get_runtime_context().get_node_id()
+    return [dataclasses.replace(r, node=node, attempt=attempt) for r in results]
+
+
+def worker_context(system_names) -> tuple[list[str], dict[str, bytes]]:
+    """What a Ray worker needs of the driver to build its systems: the driver's import path and
+    its registered factories of ``system_names``, pickled (see :func:`prepare_worker`)."""
+    from ray import cloudpickle
+
+    from safe_rl.systems.registry import SYSTEMS
+
+    return list(sys.path), {name: cloudpickle.dumps(SYSTEMS[name]) for name in set(system_names) if name in SYSTEMS}
+
+
+def prepare_worker(driver_path: list[str], systems: dict[str, bytes]) -> None:
+    """In a Ray worker: the driver's import path, then its plug-in systems (:func:`worker_context`).
+
+    The factories are unpickled only once the import path is in place (a factory from a module
+    beside the driver's script imports then); one that still cannot be is left to
+    :func:`~safe_rl.systems.registry.resolve_system`, which names the problem.
+    """
     from ray import cloudpickle
 
     from safe_rl.systems.registry import SYSTEMS
@@ -240,27 +315,20 @@ def _task(group, checkpoint: str, resume: bool, device: str, progress, driver_pa
                 SYSTEMS[name] = cloudpickle.loads(blob)
             except Exception as err:  # noqa: BLE001  (resolve_system names the problem, if there is one)
                 log.debug("system %r not unpickled in the worker (%s); resolving it by name", name, err)
-    torch.set_num_threads(1)
-    name = group_name(group)
-    total = merged_config(group).runs * merged_config(group).trials
-    last = [0.0]
-    metrics = TrialMetrics() if progress is not None else None
 
-    def report(done: int, total_: int) -> None:
-        now = time.monotonic()
-        if progress is not None and (now - last[0] >= PROGRESS_SECONDS or done == total_):
-            last[0] = now
-            progress.update.remote(name, done, total_, metrics.as_dict())
 
-    if progress is not None:
-        progress.update.remote(name, 0, total, metrics.as_dict())
-    return train_group(group, Path(checkpoint), resume=resume, device=device, progress=report, logger=metrics)
+def _cluster_cpus() -> float:
+    """The CPUs of the cluster's live nodes."""
+    import ray
+
+    return sum(n["Resources"].get("CPU", 0.0) for n in ray.nodes() if n.get("Alive"))
 
 
 def run_groups(groups: Sequence[Sequence[ExperimentConfig]], checkpoints: Sequence[Path], *,
                resume: bool = False, device: str = "cpu", progress: bool = True, address: str | None = None,
                cpus: int | None = None, on_result: Callable[[list[MemberResult]], None] | None = None,
-               alongside: Callable[[], object] | None = None) -> list[MemberResult]:
+               alongside: Callable[[], object] | None = None, retries: int = RETRIES,
+               node_wait: float = NODE_WAIT_SECONDS, storage: Storage | None = None) -> list[MemberResult]:
     """Train every group as a Ray task (in the order given: put the longest first).
 
     ``checkpoints[i]`` is group ``i``'s checkpoint file. ``on_result`` is called in this
@@ -272,26 +340,31 @@ def run_groups(groups: Sequence[Sequence[ExperimentConfig]], checkpoints: Sequen
     of them; with a cluster at ``address`` it runs at once (and with no group, after none).
     Its error, if any, is raised here after the groups. A failing group cancels the others and
     its error is raised here as the original exception.
+
+    A group whose node or worker process dies is started again up to ``retries`` times, from its
+    checkpoint. :class:`ClusterError` (naming the unfinished groups) ends the run when that is
+    spent, or when groups wait ``node_wait`` seconds with no live node that has a CPU. With a URI
+    ``storage``, the checkpoints (below ``storage.local``) live at the URI: tasks fetch and push them.
     """
     import ray
 
-    from safe_rl.systems.registry import SYSTEMS
-
     if len(groups) != len(checkpoints):
         raise ValueError(f"{len(groups)} groups but {len(checkpoints)} checkpoints")
+    if isinstance(retries, bool) or not isinstance(retries, int) or retries < 0:
+        raise ValueError(f"retries must be an integer >= 0, got {retries!r}")
+    if not (isinstance(node_wait, (int, float)) and math.isfinite(node_wait) and node_wait > 0):
+        raise ValueError(f"--node-wait must be a positive number of seconds, got {node_wait!r}")
     cores = max(1, int(connect(address, cpus).get("CPU", 1)))
-    from ray import cloudpickle
-
-    used = {c.system for g in groups for c in g}
-    systems = {name: cloudpickle.dumps(SYSTEMS[name]) for name in used if name in SYSTEMS}
-    tracker = _progress_actor() if progress else None
-    remote = ray.remote(num_cpus=1, max_retries=0)(_task)
+    driver_path, systems = worker_context(c.system for g in groups for c in g)
+    coordinator = _coordinator()
+    remote = ray.remote(num_cpus=1, max_retries=retries)(_task)
     queue = list(zip(groups, checkpoints))
     pending: dict = {}
     bars = _Bars() if progress else None
     results: list[MemberResult] = []
     local = not address
     side = _Alongside(alongside, one_thread=False) if alongside is not None and not local else None
+    no_cpu_since: float | None = None
     try:
         while queue or pending or (side is not None and side.running):
             busy = len(pending) + (side is not None and side.running)
@@ -302,23 +375,42 @@ def run_groups(groups: Sequence[Sequence[ExperimentConfig]], checkpoints: Sequen
                 busy += 1
             while queue and (not local or busy < cores):
                 g, ckpt = queue.pop(0)
-                pending[remote.remote(list(g), str(ckpt), resume, device, tracker, list(sys.path), systems)] = g
+                where = (str(Path(ckpt).resolve().relative_to(storage.local.resolve())), storage.spec()) \
+                    if storage is not None and storage.remote else (str(ckpt), None)
+                pending[remote.remote(list(g), where[0], resume, device, coordinator, driver_path, systems,
+                                      where[1])] = g
                 busy += 1
             if not pending:  # only this process's own work is left
                 side.wait(PROGRESS_SECONDS)
                 continue
             done, _ = ray.wait(list(pending), num_returns=1, timeout=PROGRESS_SECONDS)
             for ref in done:
-                pending.pop(ref)
+                group = pending.pop(ref)
                 try:
                     member_results = ray.get(ref)
                 except ray.exceptions.RayTaskError as err:
                     raise err.as_instanceof_cause() from None
+                except ray.exceptions.RayError as err:  # the node or process died more often than retried
+                    pending[ref] = group
+                    raise ClusterError(_unfinished(f"group {group_name(group)} failed {retries + 1} times "
+                                                   f"({type(err).__name__})", pending, queue)) from None
+                for r in member_results:
+                    if r.attempt > 1:
+                        log.warning("group %s: its node was lost; attempt %d resumed from trial %d of its "
+                                    "checkpoint", r.trained_with, r.attempt, r.resumed_from)
                 results += member_results
                 if on_result is not None:
                     on_result(member_results)
+            if pending and not local:
+                if _cluster_cpus() >= 1:
+                    no_cpu_since = None
+                elif no_cpu_since is None:
+                    no_cpu_since = time.monotonic()
+                elif time.monotonic() - no_cpu_since > node_wait:
+                    raise ClusterError(_unfinished(f"no live node of the cluster at {address} has a CPU "
+                                                   f"(waited {node_wait:g} s)", pending, queue))
             if bars is not None:
-                bars.show(ray.get(tracker.snapshot.remote()))
+                bars.show(ray.get(coordinator.snapshot.remote()))
     except BaseException:
         for ref in pending:
             ray.cancel(ref, force=True)
@@ -331,6 +423,12 @@ def run_groups(groups: Sequence[Sequence[ExperimentConfig]], checkpoints: Sequen
     if side is not None:
         side.join()
     return results
+
+
+def _unfinished(reason: str, pending: dict, queue: list) -> str:
+    names = [group_name(g) for g in pending.values()] + [group_name(g) for g, _ in queue]
+    return (f"{reason}; unfinished: {', '.join(names)}. What finished is written; start nodes and run the "
+            f"same command with --resume to finish from the checkpoints")
 
 
 class _Alongside:

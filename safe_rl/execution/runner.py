@@ -9,7 +9,9 @@ from pathlib import Path
 from typing import Callable
 
 from safe_rl.execution.engine import MemberResult, connect, run_groups
+from safe_rl.execution.faults import NODE_WAIT_SECONDS
 from safe_rl.execution.schedule import group_cost, plan
+from safe_rl.execution.storage import Storage
 from safe_rl.training.config import ExperimentConfig
 from safe_rl.training.lane_groups import group_name
 from safe_rl.training.records import TrialRecords
@@ -33,40 +35,45 @@ def experiment_paths(out_dir: Path, name: str) -> tuple[Path, Path]:
     return folder / "records.npz", folder / "checkpoint.pt"
 
 
-def write_records(out_dir: Path, results: list[MemberResult]) -> None:
+def write_records(storage: Storage, results: list[MemberResult]) -> None:
     """Each experiment's ``records.npz`` (:meth:`~safe_rl.training.records.TrialRecords.save_npz`:
-    written whole)."""
+    written whole), pushed to ``storage`` at once."""
     for r in results:
-        path, _ = experiment_paths(out_dir, r.config.name)
+        path, _ = experiment_paths(storage.local, r.config.name)
         path.parent.mkdir(parents=True, exist_ok=True)
         r.records.save_npz(path)
+        storage.push(path)
 
 
 def timing(r: MemberResult) -> dict:
     """The per-experiment line of ``timings.json``."""
     return {"name": r.config.name, "seconds": r.seconds, "env_steps": r.env_steps, "lane_steps": r.lane_steps,
-            "trained_with": r.trained_with}
+            "trained_with": r.trained_with, "node": r.node, "attempt": r.attempt, "resumed_from": r.resumed_from}
 
 
-def train_planned(configs: list[ExperimentConfig], out_dir: Path, *, workers: int | None, resume: bool,
+def train_planned(configs: list[ExperimentConfig], storage: Storage, *, workers: int | None, resume: bool,
                   device: str, progress: bool, address: str | None, share_lanes: bool = True,
                   on_result: Callable[[list[MemberResult]], None] | None = None,
-                  alongside: Callable[[], object] | None = None) -> list[MemberResult]:
+                  alongside: Callable[[], object] | None = None,
+                  node_wait: float = NODE_WAIT_SECONDS) -> list[MemberResult]:
     """Group ``configs`` by :func:`~safe_rl.execution.schedule.plan` for ``workers`` cores
-    and train the groups as Ray tasks, longest first, each checkpointing under ``out_dir``."""
+    and train the groups as Ray tasks, longest first, each checkpointing in ``storage``."""
     schedule = plan(configs, workers or len(configs), share_lanes=share_lanes)
     groups = sorted((g for w in schedule for g in w), key=group_cost, reverse=True)
     log.info("groups: %s", ", ".join(group_name(g) for g in groups))
-    checkpoints = [experiment_paths(out_dir, group_name(g))[1] for g in groups]
+    checkpoints = [experiment_paths(storage.local, group_name(g))[1] for g in groups]
     return run_groups(groups, checkpoints, resume=resume, device=device, progress=progress, address=address,
-                      cpus=None if address else workers, on_result=on_result, alongside=alongside)
+                      cpus=None if address else workers, on_result=on_result, alongside=alongside,
+                      node_wait=node_wait, storage=storage)
 
 
-def run_suite(configs: list[ExperimentConfig], out_dir: str | Path, *, resume: bool = False,
+def run_suite(configs: list[ExperimentConfig], out: str | Path | Storage, *, resume: bool = False,
               workers: int | None = None, device: str = "cpu", progress: bool = True,
               share_lanes: bool = True, address: str | None = None,
-              alongside: Callable[[], object] | None = None) -> list[dict]:
+              alongside: Callable[[], object] | None = None, node_wait: float = NODE_WAIT_SECONDS) -> list[dict]:
     """Run every experiment as Ray tasks (one core each); write records; return timings.
+
+    ``out`` is a folder or a storage URI (:class:`~safe_rl.execution.storage.Storage`).
 
     The schedule (:func:`safe_rl.execution.schedule.plan`) chooses which experiments train
     as blocks of lanes of one env (:func:`~safe_rl.training.train_lanes`: the same records as
@@ -75,15 +82,16 @@ def run_suite(configs: list[ExperimentConfig], out_dir: str | Path, *, resume: b
     ``share_lanes=False`` runs every experiment in its own env. ``alongside`` is called
     once in this process while the experiments train (see :func:`~safe_rl.execution.engine.run_groups`).
     """
-    out_dir = Path(out_dir)
+    storage = out if isinstance(out, Storage) else Storage(out)
     if address is None:
         workers = workers or max(1, os.cpu_count() or 1)
     connect(address, workers)  # a bad --address fails before anything is written
-    out_dir.mkdir(parents=True, exist_ok=True)
+    storage.local.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
-    results = train_planned(configs, out_dir, workers=workers, resume=resume, device=device, progress=progress,
+    results = train_planned(configs, storage, workers=workers, resume=resume, device=device, progress=progress,
                             address=address, share_lanes=share_lanes,
-                            on_result=lambda rs: write_records(out_dir, rs), alongside=alongside)
+                            on_result=lambda rs: write_records(storage, rs), alongside=alongside,
+                            node_wait=node_wait)
     names = [c.name for c in configs]
     timings = sorted((timing(r) for r in results), key=lambda t: names.index(t["name"]))
     log.info("suite finished in %.1f s", time.perf_counter() - start)

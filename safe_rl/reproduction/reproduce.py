@@ -8,20 +8,24 @@ import time
 from pathlib import Path
 
 from safe_rl.execution.engine import check_workers
-from safe_rl.reproduction.report import table_rows, write_figures, write_table
+from safe_rl.execution.faults import NODE_WAIT_SECONDS
 from safe_rl.execution.runner import load_records, quick_configs, run_suite
+from safe_rl.execution.storage import Storage
+from safe_rl.reproduction.report import table_rows, write_figures, write_table
 from safe_rl.systems.registry import make_system
 from safe_rl.training.config import load_suite
 
 log = logging.getLogger(__name__)
 
 
-def reproduce(suite_path: str | Path, out_dir: str | Path, *, quick: bool = False, resume: bool = False,
+def reproduce(suite_path: str | Path, out_dir: str | Path | Storage, *, quick: bool = False, resume: bool = False,
               workers: int | None = None, progress: bool = True, device: str = "cpu",
-              address: str | None = None) -> dict:
-    """Run the suite on Ray and write ``table1.csv``, ``table1.md``, ``fig2-4.png`` and ``timings.json``.
+              address: str | None = None, node_wait: float = NODE_WAIT_SECONDS) -> dict:
+    """Run the suite on Ray and write ``table1.csv``, ``table1.md``, ``fig2-4.png`` and ``timings.json``
+    (whose content it returns).
 
     Local Ray with ``workers`` cores (default: all) unless ``address`` names a running cluster.
+    ``out_dir`` is a folder, a storage URI or a :class:`~safe_rl.execution.storage.Storage`.
 
     A few seconds with ``quick``:
 
@@ -33,7 +37,9 @@ def reproduce(suite_path: str | Path, out_dir: str | Path, *, quick: bool = Fals
     suite, configs = load_suite(suite_path)
     if quick:
         configs = quick_configs(configs)
-    out_dir = Path(out_dir)
+    storage = out_dir if isinstance(out_dir, Storage) else Storage(out_dir)
+    storage.pull()
+    out_dir = storage.local
     earlier = _earlier_train_seconds(out_dir) if resume else 0.0
     start = time.perf_counter()
     reference: dict = {}  # the constant-w rows and the bounds: they do not depend on training
@@ -44,8 +50,8 @@ def reproduce(suite_path: str | Path, out_dir: str | Path, *, quick: bool = Fals
         reference["seconds"] = time.perf_counter() - t0
 
     # computed while the experiments train (or after the suite, if there was nothing to train)
-    timings = run_suite(configs, out_dir, resume=resume, workers=workers, progress=progress, device=device,
-                        address=address, alongside=reference_rows)
+    timings = run_suite(configs, storage, resume=resume, workers=workers, progress=progress, device=device,
+                        address=address, alongside=reference_rows, node_wait=node_wait)
     train_seconds = time.perf_counter() - start
     if not reference:
         reference_rows()
@@ -60,6 +66,7 @@ def reproduce(suite_path: str | Path, out_dir: str | Path, *, quick: bool = Fals
                "total_seconds": time.perf_counter() - start, "reference_rows_seconds": reference["seconds"],
                "experiments": timings, "rows": rows, "baselines": baselines, "bounds": bounds}
     (out_dir / "timings.json").write_text(json.dumps(summary, indent=2, default=str))
+    storage.push_all()
     return summary
 
 

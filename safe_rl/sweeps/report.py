@@ -45,7 +45,8 @@ def _nanmean_columns(e: np.ndarray) -> np.ndarray:
         return np.where(ok.any(0), np.nansum(e, 0) / np.maximum(ok.sum(0), 1), np.nan)
 
 
-def _cell(value) -> str:
+def cell(value) -> str:
+    """A table cell: ``–`` for nothing, a float to 4 significant digits, anything else as text."""
     if value is None:
         return "–"
     if isinstance(value, float):
@@ -76,8 +77,8 @@ def write_summary(rows: list[dict], swept: list[str], out_dir: Path) -> None:
     for r in rows:
         last = "–" if r["mean"] is None else f"{r['mean']:.2f} ± {r['std']:.2f}"
         ratio = "–" if r["paper"] is None or r["mean"] is None else f"{r['mean'] / r['paper']:.3f}"
-        cells = [r["point"], r["base"], *[_cell(r["values"].get(k)) for k in swept], last, _cell(r["min"]),
-                 _cell(r["max"]), _cell(r["auc_mean"]), *([_cell(r["paper"]), ratio] if paper else []),
+        cells = [r["point"], r["base"], *[cell(r["values"].get(k)) for k in swept], last, cell(r["min"]),
+                 cell(r["max"]), cell(r["auc_mean"]), *([cell(r["paper"]), ratio] if paper else []),
                  str(r["violations"]), str(r["corrections"])]
         lines.append("| " + " | ".join(cells) + " |")
     (out_dir / "summary.md").write_text("\n".join(lines) + "\n")

@@ -11,6 +11,8 @@ Layout of ``--out``::
     paper_fit.md           per point of the file, how close the experiments come to the paper's
                            values (when every base experiment names one), closest first
 
+``--out`` may also be a storage URI (:mod:`safe_rl.execution.storage`): the same files, there.
+
 Finished points are never trained again: a resumed sweep (``--resume``, e.g. after
 ``kill -9`` of the driver) trains the unfinished ones from their last checkpoints and leaves the
 finished points' files as they were.
@@ -25,7 +27,9 @@ from pathlib import Path
 
 from safe_rl.files import read_regular_file, write_atomically
 from safe_rl.execution.engine import MemberResult, connect
+from safe_rl.execution.faults import NODE_WAIT_SECONDS
 from safe_rl.execution.runner import experiment_paths, train_planned, write_records
+from safe_rl.execution.storage import Storage
 from safe_rl.sweeps.report import paper_fit, point_row, write_effects, write_paper_fit, write_summary
 from safe_rl.sweeps.spec import Sweep, SweepPoint, load_sweep
 
@@ -46,25 +50,28 @@ def _manifest(sweep: Sweep) -> dict:
             "points": [{"name": p.name, "base": p.base, "overrides": p.overrides} for p in sweep.points]}
 
 
-def _check_out(out_dir: Path, sweep: Sweep, resume: bool) -> None:
-    """Refuse to mix two sweeps in one folder, or to start over on a sweep without --resume."""
+def _check_out(out_dir: Path, sweep: Sweep, resume: bool, shown: str | None = None) -> None:
+    """Refuse to mix two sweeps in one folder, or to start over on a sweep without --resume
+    (``shown``: how to name the folder, e.g. the URI it mirrors)."""
+    shown = shown or str(out_dir)
     if out_dir.exists() and not out_dir.is_dir():
-        raise ValueError(f"--out {out_dir} is a file, not a folder")
+        raise ValueError(f"--out {shown} is a file, not a folder")
     manifest = out_dir / MANIFEST
     if not manifest.exists():
         if resume:
-            raise ValueError(f"--resume: no sweep in {out_dir} (no {MANIFEST})")
+            raise ValueError(f"--resume: no sweep in {shown} (no {MANIFEST})")
         if out_dir.is_dir() and any(out_dir.iterdir()):
-            raise ValueError(f"--out {out_dir} is not empty; give a new folder for a new sweep")
+            raise ValueError(f"--out {shown} is not empty; give a new folder for a new sweep")
         return
     if not resume:
-        raise ValueError(f"{out_dir} holds a sweep already; --resume continues it (or give a new folder)")
+        raise ValueError(f"{shown} holds a sweep already; --resume continues it (or give a new folder)")
     try:
         digest = json.loads(read_regular_file(manifest, MAX_MANIFEST_BYTES))["digest"]
     except (OSError, ValueError, KeyError, TypeError) as err:
-        raise ValueError(f"--resume: {manifest} is unreadable ({err}); it was not written by safe-rl sweep") from None
+        raise ValueError(f"--resume: {shown}/{MANIFEST} is unreadable ({err}); it was not written by safe-rl "
+                         f"sweep") from None
     if digest != sweep.digest:
-        raise ValueError(f"--resume: {sweep.path} defines other points than the sweep in {out_dir} "
+        raise ValueError(f"--resume: {sweep.path} defines other points than the sweep in {shown} "
                          f"(digest {sweep.digest} vs {digest}); give a new folder for a changed sweep")
 
 
@@ -80,9 +87,15 @@ def finished(out_dir: Path, point: SweepPoint) -> dict | None:
         return None
 
 
-def run_sweep(path: str | Path, out_dir: str | Path, *, resume: bool = False, address: str | None = None,
-              workers: int | None = None, device: str = "cpu", progress: bool = True) -> list[dict]:
-    """Train every unfinished point of the sweep at ``path`` into ``out_dir``; one row per point.
+#: what the sweep writes besides each point's folder, once every point finished
+REPORTS = ("summary.csv", "summary.md", "effects.png", "paper_fit.md")
+
+
+def run_sweep(path: str | Path, out_dir: str | Path | Storage, *, resume: bool = False, address: str | None = None,
+              workers: int | None = None, device: str = "cpu", progress: bool = True,
+              node_wait: float = NODE_WAIT_SECONDS) -> list[dict]:
+    """Train every unfinished point of the sweep at ``path`` into ``out_dir`` (a folder, a storage
+    URI or a :class:`~safe_rl.execution.storage.Storage`); one row per point.
 
     Points that differ only in seed, runs (or SARSA's values) train as blocks of lanes of one
     env (:mod:`safe_rl.training.lane_groups`); the groups run as Ray tasks
@@ -94,10 +107,10 @@ def run_sweep(path: str | Path, out_dir: str | Path, *, resume: bool = False, ad
         >>> rows = run_sweep("configs/sweeps/smoke.yaml", "/tmp/smoke-sweep")  # doctest: +SKIP
     """
     sweep = load_sweep(path)
-    out_dir = Path(out_dir)
-    if not str(out_dir).strip():
-        raise ValueError("--out must name a folder, got ''")
-    _check_out(out_dir, sweep, resume)
+    storage = out_dir if isinstance(out_dir, Storage) else Storage(out_dir)
+    storage.pull()
+    out_dir = storage.local
+    _check_out(out_dir, sweep, resume, shown=str(storage))
     for p in sweep.points:  # every point's folder inside --out, before anything is written
         experiment_paths(out_dir, p.name)
     cpus = workers or (None if address else max(1, os.cpu_count() or 1))
@@ -105,23 +118,26 @@ def run_sweep(path: str | Path, out_dir: str | Path, *, resume: bool = False, ad
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
     except OSError as err:
-        raise ValueError(f"--out {out_dir}: cannot create it ({err.strerror})") from None
+        raise ValueError(f"--out {storage}: cannot create it ({err.strerror})") from None
     if not (out_dir / MANIFEST).exists():
         _write_json(out_dir / MANIFEST, _manifest(sweep))
+        storage.push(out_dir / MANIFEST)
     by_name = {p.name: p for p in sweep.points}
     todo = [p for p in sweep.points if finished(out_dir, p) is None]
     log.info("%d of %d points to train", len(todo), len(sweep.points))
 
     def keep(results: list[MemberResult]) -> None:
-        write_records(out_dir, results)
+        write_records(storage, results)
         for r in results:
             folder = experiment_paths(out_dir, r.config.name)[0].parent
-            _write_json(folder / "result.json", point_row(by_name[r.config.name], r.records, r.seconds,
-                                                                sweep.swept))
+            _write_json(folder / "result.json", {**point_row(by_name[r.config.name], r.records, r.seconds,
+                                                             sweep.swept),
+                                                 "node": r.node, "attempt": r.attempt, "resumed_from": r.resumed_from})
+            storage.push(folder / "result.json")  # last: a point with a result.json is finished
 
     if todo:
-        train_planned([p.config for p in todo], out_dir, workers=cpus, resume=True, device=device,
-                      progress=progress, address=address, on_result=keep)
+        train_planned([p.config for p in todo], storage, workers=cpus, resume=True, device=device,
+                      progress=progress, address=address, on_result=keep, node_wait=node_wait)
     rows = [finished(out_dir, p) for p in sweep.points]
     missing = [p.name for p, r in zip(sweep.points, rows) if r is None]
     if missing:
@@ -129,4 +145,5 @@ def run_sweep(path: str | Path, out_dir: str | Path, *, resume: bool = False, ad
     write_summary(rows, sweep.swept, out_dir)
     write_effects(rows, sweep.swept, out_dir / "effects.png")
     write_paper_fit(paper_fit(rows, sweep.same_as, sweep.indices), out_dir)
+    storage.push(*(out_dir / name for name in REPORTS if (out_dir / name).is_file()))
     return rows

@@ -30,6 +30,10 @@ each of ``points`` and each ``random`` sample, without duplicates, in that order
 is trained for every base experiment, except where it sets only the other algorithm's keys
 (``cacla.*`` for a SARSA experiment, ``sarsa.*`` for a CACLA one): that point is the base
 point there, which is trained once. Any error names the file and the key (:class:`~safe_rl.training.config.ConfigError`).
+
+A file may instead have a ``search:`` section, exclusive with ``vary``, ``grid``, ``points`` and
+``random``: Ray Tune then samples the points (:mod:`safe_rl.sweeps.search_spec`,
+:mod:`safe_rl.sweeps.search`); :func:`load_sweep` refuses it.
 """
 
 from __future__ import annotations
@@ -52,6 +56,8 @@ from safe_rl.training.config import (ConfigError, ExperimentConfig, _coerce, _re
 #: the most points a sweep may have (over all base experiments)
 MAX_POINTS = 10_000
 SECTIONS = ("base", "overrides", "vary", "grid", "points", "random")
+#: the sections that list points; a ``search:`` section (:mod:`safe_rl.sweeps.search_spec`) replaces them
+POINT_SECTIONS = ("vary", "grid", "points", "random")
 DISTRIBUTIONS = ("uniform", "loguniform", "randint", "choice")
 #: keys a sweep may not set: the points' names are the sweep's
 FIXED = ("name",)
@@ -158,13 +164,16 @@ def _value_list(values: Any, key: str) -> list:
     return [check_value(key.split(".", 1)[1], v) for v in values]
 
 
-def _distribution(dotted: str, spec: Any) -> tuple[str, Any]:
-    key = f"random.space.{dotted}"
+def _distribution(dotted: str, spec: Any, section: str = "random") -> tuple[str, Any]:
+    """``(kind, arg)`` of the distribution ``spec`` of the key ``dotted`` in ``<section>.space``
+    (``random`` or ``search``), checked: both ends of a range, and every choice, are values the key
+    takes; ``ConfigError`` naming ``<section>.space.<dotted>`` otherwise."""
+    key = f"{section}.space.{dotted}"
     if not isinstance(spec, dict) or len(spec) != 1 or next(iter(spec)) not in DISTRIBUTIONS:
         raise ConfigError(f"{key}: expected one of {{{': ..., '.join(DISTRIBUTIONS)}: ...}}, got {_short(spec)}")
     (kind, arg), = spec.items()
     if kind == "choice":
-        return kind, _value_list(arg, f"random.{dotted}")
+        return kind, _value_list(arg, f"{section}.{dotted}")
     if (not isinstance(arg, list) or len(arg) != 2
             or not all(isinstance(a, (int, float)) and not isinstance(a, bool) and math.isfinite(a) for a in arg)
             or not arg[0] < arg[1]):
@@ -176,6 +185,24 @@ def _distribution(dotted: str, spec: Any) -> tuple[str, Any]:
     for bound in arg:  # both ends must be values the key takes
         check_value(dotted, int(bound) if kind == "randint" else float(bound))
     return kind, arg
+
+
+def check_search_alone(data: dict) -> None:
+    """``ConfigError`` if a sweep file's mapping ``data`` has a ``search:`` section beside one that
+    lists points (``vary``, ``grid``, ``points``, ``random``): a file either lists its points or
+    searches for them.
+
+    Examples:
+        >>> check_search_alone({"base": "cacla.yaml", "search": {}, "vary": {}})
+        Traceback (most recent call last):
+        ...
+        safe_rl.training.config.ConfigError: search: cannot be combined with vary (a sweep file either lists its points or searches; give them as two files)
+    """
+    if "search" in data:
+        listed = [k for k in POINT_SECTIONS if k in data]
+        if listed:
+            raise ConfigError(f"search: cannot be combined with {', '.join(listed)} (a sweep file either lists its "
+                              "points or searches; give them as two files)")
 
 
 def _draw(rng: random.Random, kind: str, arg: Any) -> Any:
@@ -257,6 +284,10 @@ def load_sweep(path: str | Path) -> Sweep:
     path = Path(path)
     data = _read_yaml(path)
     try:
+        check_search_alone(data)
+        if "search" in data:
+            raise ConfigError("search: this file searches with Ray Tune; `safe-rl sweep` runs it "
+                              "(safe_rl.sweeps.search.run_search), load_sweep lists points only")
         unknown = [k for k in data if k not in SECTIONS]
         if unknown:
             raise ConfigError(f"unknown key {_short(unknown[0])} (known: {', '.join(SECTIONS)})")

@@ -53,6 +53,7 @@ class TrainResult:
     env_steps: int  # batched steps
     lane_steps: int  # sum over lanes
     seconds: float
+    resumed_from: int = 0  # finished trials (over all runs) the run found in its checkpoint
 
 
 def fingerprint(cfg: ExperimentConfig | Sequence[ExperimentConfig]) -> str:
@@ -351,13 +352,15 @@ def train(cfg: ExperimentConfig, *, device: str | torch.device = "cpu", checkpoi
 def train_lanes(configs: Sequence[ExperimentConfig], *, device: str | torch.device = "cpu",
                 checkpoint: str | Path | None = None, resume: bool = False,
                 progress: bool | Callable[[int, int], None] = True, max_env_steps: int | None = None,
-                logger: Logger | None = None) -> list[TrainResult]:
+                logger: Logger | None = None,
+                on_checkpoint: Callable[[Path], None] | None = None) -> list[TrainResult]:
     """Train several lane-compatible experiments as blocks of lanes of one env.
 
     Each experiment keeps its own seed and random stream, so its records equal those of
     :func:`train` on it alone (tested); they differ in wall time only. Which experiments are
     compatible: :func:`safe_rl.training.lane_groups.check_compatible`. Arguments as for
-    :func:`train`; one checkpoint holds the whole group.
+    :func:`train`; one checkpoint holds the whole group, and ``on_checkpoint(path)`` is called
+    after each one is written (e.g. to copy it to storage other machines reach).
 
     Examples:
         >>> from safe_rl.training import ExperimentConfig, train_lanes
@@ -381,7 +384,7 @@ def train_lanes(configs: Sequence[ExperimentConfig], *, device: str | torch.devi
     total = cfg.runs * cfg.trials
     bar = _progress(total, cfg.name) if progress is True else None
     callback = progress if callable(progress) else None
-    done_before = run.trials_done()
+    done_before = resumed_from = run.trials_done()
     if bar is not None:
         bar.update(done_before)
     while not run.all_done:
@@ -401,20 +404,24 @@ def train_lanes(configs: Sequence[ExperimentConfig], *, device: str | torch.devi
         if checkpoint is not None and min(run.trial_counts) >= run.next_checkpoint:
             run.next_checkpoint += cfg.checkpoint_every
             save_checkpoint(checkpoint, run.state())
+            if on_checkpoint is not None:
+                on_checkpoint(Path(checkpoint))
     if bar is not None:
         bar.close()
     if checkpoint is not None:
         save_checkpoint(checkpoint, run.state())
+        if on_checkpoint is not None:
+            on_checkpoint(Path(checkpoint))
     seconds = time.perf_counter() - start
     if len(blocks) == 1:
         return [TrainResult(config=blocks[0], records=run.records, env_steps=run.env_steps,
-                            lane_steps=int(run.records.steps.sum()), seconds=seconds)]
+                            lane_steps=int(run.records.steps.sum()), seconds=seconds, resumed_from=resumed_from)]
     results = []
     for block, records in run.block_results():
         # the batched steps this block needed alone: until its slowest lane finished
         env_steps = min(run.env_steps, int(records.steps.sum(1).max()))
         results.append(TrainResult(config=block, records=records, env_steps=env_steps,
-                                   lane_steps=int(records.steps.sum()), seconds=seconds))
+                                   lane_steps=int(records.steps.sum()), seconds=seconds, resumed_from=resumed_from))
     return results
 
 
