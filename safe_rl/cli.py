@@ -545,8 +545,9 @@ def _cluster_options(parser: argparse.ArgumentParser) -> None:
     from safe_rl.execution.faults import NODE_WAIT_SECONDS
 
     parser.add_argument("--node-wait", type=_seconds, default=NODE_WAIT_SECONDS, metavar="SECONDS",
-                        help="how long unfinished groups may wait for a live node with a CPU before the run "
-                             f"stops with a list of what is unfinished (default {NODE_WAIT_SECONDS:g})")
+                        help="on a cluster: how long unfinished groups may wait for a live node with a CPU before "
+                             f"the run stops with a list of what is unfinished (default {NODE_WAIT_SECONDS:g}; "
+                             "a search stops at its first failed sample instead)")
 
 
 def main(argv: list[str] | None = None) -> int:

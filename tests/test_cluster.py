@@ -27,6 +27,7 @@ CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 SWEEP = ("overrides: {runs: 1, trials: %d, checkpoint_every: 1, integrator.compile: false, compile: false}\n"
          "vary: {rbf.width_scale: [0.7, 2.0]}\n")
 NAMES = ["cacla-p000", "cacla-p001", "cacla-p002"]
+TRIALS = 8
 
 
 def _cluster(workers: int):
@@ -39,12 +40,10 @@ def _cluster(workers: int):
 
 
 @pytest.fixture
-def sweep_file(tmp_path):
-    def make(trials: int) -> Path:
-        path = tmp_path / "sweep.yaml"
-        path.write_text(f"base: {CONFIGS / 'cacla.yaml'}\n" + SWEEP % trials)
-        return path
-    return make
+def sweep(tmp_path) -> Path:
+    path = tmp_path / "sweep.yaml"
+    path.write_text(f"base: {CONFIGS / 'cacla.yaml'}\n" + SWEEP % TRIALS)
+    return path
 
 
 def _command(sweep: Path, out: Path, address: str, *extra: str) -> list[str]:
@@ -52,10 +51,16 @@ def _command(sweep: Path, out: Path, address: str, *extra: str) -> list[str]:
             address, "--no-progress", "--no-check", "--json", *extra]
 
 
+#: every sweep of this module trains the same points for the same trials: their records alone, once
+_ALONE: dict[str, TrialRecords] = {}
+
+
 def _assert_records_as_alone(sweep: Path, out: Path) -> None:
     """Every point's records equal ``train`` on its config alone, bitwise."""
     for point in load_sweep(sweep).points:
-        alone = train(point.config, progress=False).records
+        if point.name not in _ALONE:
+            _ALONE[point.name] = train(point.config, progress=False).records
+        alone = _ALONE[point.name]
         swept = TrialRecords.load_npz(out / point.name / "records.npz")
         assert alone.end_time.equal(swept.end_time) and alone.steps.equal(swept.steps), point.name
         assert alone.corrections.equal(swept.corrections), point.name
@@ -73,27 +78,11 @@ def _results(out: Path) -> dict[str, dict]:
     return {n: json.loads((out / n / "result.json").read_text()) for n in NAMES if (out / n / "result.json").exists()}
 
 
-def test_on_nodes_that_stay_groups_spread_records_equal_a_run_alone_and_a_killed_driver_resumes(tmp_path,
-                                                                                                 sweep_file):
+def test_on_nodes_that_stay_a_killed_driver_resumes_groups_spread_and_records_equal_a_run_alone(tmp_path, sweep):
     cluster, _ = _cluster(workers=2)
     try:
-        # a sweep through --address and a file:// URI: spread over both nodes, records as alone
-        sweep, out = sweep_file(4), tmp_path / "out"
-        res = subprocess.run(_command(sweep, out, cluster.address), capture_output=True, text=True, timeout=240)
-        assert res.returncode == 0, res.stderr
-        rows = json.loads(res.stdout)
-        assert [r["point"] for r in rows] == NAMES and all(r["violations"] == 0 for r in rows)
-        nodes = {r["node"] for r in rows}
-        assert len(nodes) == 2 and "" not in nodes, rows  # both worker nodes trained groups (the head has no CPU)
-        assert all(r["attempt"] == 1 for r in rows)
-        # the URI received every file, checkpoints included (pushed by the tasks themselves)
-        assert all((out / n / f).is_file() for n in NAMES for f in ("records.npz", "result.json", "checkpoint.pt"))
-        assert (out / "summary.csv").is_file() and (out / "sweep.json").is_file()
-        assert not list(out.rglob("*.partial"))
-        _assert_records_as_alone(sweep, out)
-
-        # the driver killed with kill -9: the cluster ends its tasks, and --resume finishes the sweep
-        sweep, out = sweep_file(8), tmp_path / "killed"
+        # a sweep through --address into a file:// URI, its driver killed with kill -9 after one point
+        out = tmp_path / "out"
         cmd = _command(sweep, out, cluster.address)
         proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         _wait_for(lambda: bool(_results(out)), proc)
@@ -105,26 +94,35 @@ def test_on_nodes_that_stay_groups_spread_records_equal_a_run_alone_and_a_killed
         time.sleep(2.0)
         stamps = [c.stat().st_mtime_ns for c in ckpts]
         time.sleep(1.5)
-        assert [c.stat().st_mtime_ns for c in ckpts] == stamps  # nothing trains on for a dead driver
+        assert [c.stat().st_mtime_ns for c in ckpts] == stamps  # the cluster ends a dead driver's tasks
         kept = {n: (out / n / "records.npz").read_bytes() for n in done}
+        # --resume finishes it: the finished points' files as they were, the rest from their checkpoints
         res = subprocess.run(cmd + ["--resume"], capture_output=True, text=True, timeout=240)
         assert res.returncode == 0, res.stderr
-        assert all((out / n / "records.npz").read_bytes() == kept[n] for n in done)  # nothing finished redone
+        rows = json.loads(res.stdout)
+        assert [r["point"] for r in rows] == NAMES and all(r["violations"] == 0 for r in rows)
+        assert all((out / n / "records.npz").read_bytes() == kept[n] for n in done)
+        # the groups went to both worker nodes (the head has no CPU), none was lost
+        nodes = {r["node"] for r in rows}
+        assert len(nodes) == 2 and "" not in nodes and all(r["attempt"] == 1 for r in rows), rows
+        # the URI received every file, checkpoints included (pushed by the tasks themselves), each whole
+        assert all((out / n / f).is_file() for n in NAMES for f in ("records.npz", "result.json", "checkpoint.pt"))
+        assert (out / "summary.csv").is_file() and (out / "sweep.json").is_file()
+        assert not list(out.rglob("*.partial"))
         _assert_records_as_alone(sweep, out)
     finally:
         cluster.shutdown()
 
 
-def test_a_lost_node_s_group_resumes_elsewhere_and_no_node_left_is_one_error_that_resume_mends(tmp_path,
-                                                                                                sweep_file):
+def test_a_lost_node_s_group_resumes_elsewhere_and_no_node_left_is_one_error_that_resume_mends(tmp_path, sweep):
     cluster, nodes = _cluster(workers=2)
     try:
         # one of two nodes removed while both train: its group resumes on the other from its checkpoint
-        sweep, out = sweep_file(10), tmp_path / "out"
+        out = tmp_path / "out"
         proc = subprocess.Popen(_command(sweep, out, cluster.address), stdout=subprocess.PIPE,
                                 stderr=subprocess.PIPE, text=True)
         _wait_for(lambda: sum((out / n / "checkpoint.pt").exists() for n in NAMES) >= 2, proc)
-        time.sleep(1.0)
+        time.sleep(0.5)
         cluster.remove_node(nodes[0])
         stdout, stderr = proc.communicate(timeout=240)
         assert proc.returncode == 0, stderr
@@ -137,7 +135,7 @@ def test_a_lost_node_s_group_resumes_elsewhere_and_no_node_left_is_one_error_tha
         _assert_records_as_alone(sweep, out)
 
         # the last node removed: one line naming what is unfinished, exit 1; a new node and --resume finish
-        sweep, out = sweep_file(6), tmp_path / "stranded"
+        out = tmp_path / "stranded"
         cmd = _command(sweep, out, cluster.address, "--node-wait", "2")
         proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         _wait_for(lambda: bool(_results(out)), proc)

@@ -42,7 +42,7 @@ def _batched_end_times(config: IntegratorConfig, fractions=FRACTIONS) -> list[fl
 
 
 @pytest.mark.parametrize("config", [IntegratorConfig(),
-                                    pytest.param(IntegratorConfig(method="rk4"), marks=pytest.mark.slow)],
+                                    pytest.param(IntegratorConfig(method="rk4"), marks=pytest.mark.long)],
                          ids=["dopri5", "rk4"])
 def test_end_times_agree_with_scipy(config, scipy_end_times):
     # (eager rk4 skips w = 0.1·u_max, the longest trajectory; the native rk4 is checked on it in

@@ -176,3 +176,40 @@ def test_transcription_flow_is_the_env_rk4_on_each_interval():
         alone = integrate_rk4(p_sys.dynamics, torch.from_numpy(x[k:k + 1]), torch.tensor([[u[k]]]), float(h[k]),
                               substeps=4, chunk=4).x.numpy()
         np.testing.assert_allclose(flowed[k:k + 1], alone, rtol=0, atol=1e-14)
+
+
+@pytest.mark.parametrize("system", [Pendulum(), DoubleIntegrator()], ids=["pendulum", "double_integrator"])
+@pytest.mark.parametrize("hold", [None, 0.25], ids=["free", "hold"])
+def test_grouped_continuity_jacobian_is_slsqps_one_at_a_time_jacobian_bit_for_bit(system, hold):
+    """The grouped forward differences give exactly the quotients SLSQP's own differencing of
+    every variable alone gives, at the seed, at a perturbed point and with torques at their bounds."""
+    from scipy.optimize._numdiff import approx_derivative
+
+    from safe_rl.price_of_safety.time_optimal import SLSQP_STEP, _Transcription
+
+    n, d = 12, system.state_dim
+    low, high = float(system.control_low.reshape(-1)[0]), float(system.control_high.reshape(-1)[0])
+    tr = _Transcription(system, system.start_state(1, dtype=torch.float64)[0].numpy(), n, 4, hold)
+    box = (np.array([1e-3] + [low] * n + [-np.inf] * (n * d)), np.array([5.0] + [high] * n + [np.inf] * (n * d)))
+    rng = np.random.default_rng(0)
+    for trial in range(3):
+        u = rng.uniform(low, high, n)
+        if trial == 2:
+            u[::2] = high  # at a bound: the step turns back there
+            u[1::4] = low
+        z = np.concatenate(([0.2 + rng.uniform()], u, rng.normal(0, 1, n * d)))
+        dense = approx_derivative(tr.continuity, z, method="2-point", abs_step=SLSQP_STEP, bounds=box)
+        grouped = tr.continuity_jacobian(box)(z)
+        assert np.array_equal(dense, grouped), np.abs(dense - grouped).max()
+
+
+def test_a_scan_that_stops_once_the_fastest_basins_are_known_finds_what_the_whole_scan_finds():
+    from safe_rl.price_of_safety.extremals import _basins, scan_extremals
+
+    di = DoubleIntegrator()
+    dirs, _ = costate_directions(2, 360)
+    whole = scan_extremals(di, dirs, 3.0, 0.01).numpy()  # two neighbouring directions enter: one basin
+    early = scan_extremals(di, dirs, 3.0, 0.01, enough=lambda e: len(_basins(e.numpy(), 1)) >= 1).numpy()
+    assert np.isfinite(whole).sum() == 2 and np.isfinite(early).sum() == 1  # it did stop early ...
+    assert _basins(early, 1) == _basins(whole, 1)  # ... with the same fastest basin, to the bit
+    assert np.array_equal(early[_basins(early, 1)], whole[_basins(whole, 1)])

@@ -209,7 +209,7 @@ def test_optuna_asha_search_trains_what_train_does(tmp_path, capsys, monkeypatch
     assert json.loads((out / "search.json").read_text())["digest"] == spec.digest
 
 
-@pytest.mark.slow
+@pytest.mark.long  # (a Tune run of its own: the Optuna + ASHA search is the full suite's)
 def test_random_search_without_scheduler_trains_every_sample(tmp_path, monkeypatch):
     from safe_rl.sweeps import run_search
 
@@ -224,7 +224,7 @@ def test_random_search_without_scheduler_trains_every_sample(tmp_path, monkeypat
         assert (tmp_path / "out" / r["records"]).is_file()
 
 
-@pytest.mark.slow
+@pytest.mark.long  # (a Tune run of its own)
 def test_a_sample_the_config_refuses_stops_the_search_with_its_error(tmp_path, capsys, monkeypatch):
     # both ends of the range are valid (multiples of integrator.chunk, 5), the value drawn inside is not
     monkeypatch.setenv("RAY_ADDRESS", "local")

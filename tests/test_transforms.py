@@ -51,7 +51,8 @@ def test_single_env_specs_alone_and_with_counters(extra):
     check_env_specs(constrained(3, *extra, StepCounter(), RewardSum()))
 
 
-@pytest.mark.parametrize("batched", [SerialEnv, pytest.param(ParallelEnv, marks=pytest.mark.slow)])
+# ParallelEnv with the long checks (CI runs them): tests/test_env.py runs one in the full suite
+@pytest.mark.parametrize("batched", [SerialEnv, pytest.param(ParallelEnv, marks=pytest.mark.long)])
 @pytest.mark.parametrize("discrete", [False, True])
 def test_serial_and_parallel(batched, discrete):
     def make():

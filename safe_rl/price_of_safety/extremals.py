@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Callable
 
 import numpy as np
 import torch
@@ -50,7 +51,7 @@ class ExtremalResult:
     replayed_time: float  # the state alone, integrated by solve_ivp under those arcs
     directions: int  # how many costate directions were scanned
     exhaustive: bool  # a dense grid of every direction (2-D state) or a sample of them
-    entered: int  # how many scanned extremals reached the goal within the horizon
+    entered: int  # how many scanned extremals reached the goal before the first fan's scan ended
     candidates: list[float] = field(default_factory=list)  # refined end-times of the best basins
 
 
@@ -120,7 +121,7 @@ def extremal_rk4_step(system: ControlAffineSystem, x: torch.Tensor, p: torch.Ten
 
 @torch.no_grad()
 def scan_extremals(system: ControlAffineSystem, directions: torch.Tensor, horizon: float, step: float,
-                   *, record: bool = False):
+                   *, record: bool = False, enough: Callable[[torch.Tensor], bool] | None = None):
     """First goal entry (s) of the extremal from the start state for each costate direction.
 
     Batched classical RK4 with ``step`` on the state–costate system, the costate renormalised
@@ -128,6 +129,11 @@ def scan_extremals(system: ControlAffineSystem, directions: torch.Tensor, horizo
     event (``inf`` where none enters within ``horizon``). With ``record=True`` (one direction)
     it returns ``(entry, switch_times, torques)`` instead: the bang-bang arcs up to the entry,
     each switch located by linear interpolation of the switching function.
+
+    The scan stops when every direction has entered, or earlier once ``enough(entry)`` holds
+    after a step (the entries so far, ``inf`` for the rest). Entries are found in the order of
+    their times, so a question about the fastest entries (which basins, which direction of a
+    fan is fastest) has its final answer as soon as ``enough`` says so: later entries are slower.
     """
     k = directions.shape[0]
     if record and k != 1:
@@ -147,7 +153,7 @@ def scan_extremals(system: ControlAffineSystem, directions: torch.Tensor, horizo
         if bool(hit.any()):
             frac = (event / (event - new_event)).clamp(0, 1)  # linear in the event between the nodes
             entry = torch.where(hit, (i + frac) * step, entry)
-            if bool(torch.isfinite(entry).all()):
+            if bool(torch.isfinite(entry).all()) or (enough is not None and enough(entry)):
                 break
         event = new_event
         if record:
@@ -216,7 +222,9 @@ def time_optimal_by_extremals(system: ControlAffineSystem, *, directions: int = 
     if system.control_dim != 1:
         raise ValueError(f"the extremal scan handles one control input, got {system.control_dim}")
     dirs, exhaustive = costate_directions(system.state_dim, directions)
-    entry = scan_extremals(system, dirs, horizon, step).numpy()
+    # (the scan ends once the fastest separate basins are known: the later entries change nothing)
+    entry = scan_extremals(system, dirs, horizon, step,
+                           enough=lambda e: len(_basins(e.numpy(), basins)) >= basins).numpy()
     finite = np.isfinite(entry)
     if not finite.any():
         return ExtremalResult(math.inf, [], [], [], math.inf, len(dirs), exhaustive, 0)
@@ -228,7 +236,8 @@ def time_optimal_by_extremals(system: ControlAffineSystem, *, directions: int = 
     half_width = 8 * (2 * math.pi / len(dirs) if n == 2 else len(dirs) ** (-1 / max(n - 1, 1)))
     for level in (1, 2) if n > 1 else ():
         fan = torch.cat([_neighbours(c, half_width, zoom) for c in centres])
-        t_fan = scan_extremals(system, fan, min(horizon, min(candidates) + 1.0), step / 2)
+        t_fan = scan_extremals(system, fan, min(horizon, min(candidates) + 1.0), step / 2,
+                               enough=lambda e: bool(torch.isfinite(e.view(-1, zoom)).any(1).all()))
         t_fan = t_fan.numpy().reshape(len(centres), zoom)
         picks = t_fan.argmin(1)
         centres = [fan[b * zoom + j] for b, j in enumerate(picks)]

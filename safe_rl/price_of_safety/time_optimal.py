@@ -19,7 +19,7 @@ bound (the pendulum's energy argument in :mod:`safe_rl.price_of_safety.bounds`) 
 Examples:
     >>> from safe_rl.systems import DoubleIntegrator
     >>> from safe_rl.price_of_safety.time_optimal import minimum_time_solve
-    >>> r = minimum_time_solve(DoubleIntegrator(), w=0.311)
+    >>> r = minimum_time_solve(DoubleIntegrator(), w=0.311, intervals=10)  # a couple of seconds
     >>> r.converged, round(r.end_time, 2)  # exact (bang-bang, one switch): 1.9296 s
     (True, 1.93)
 """
@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 import torch
@@ -81,6 +82,10 @@ def safe_seed(system: ControlAffineSystem, w: float, *, integrator: IntegratorCo
     return _unwrap(np.array(nodes), system.periods), np.array(torques), float(nxt["time"])
 
 
+#: the forward-difference step of SLSQP's Jacobians (its default ``eps``)
+SLSQP_STEP = float(np.sqrt(np.finfo(float).eps))
+
+
 class _Transcription:
     """Variables ``z = (τ, u_0…u_{N−1}, x_1…x_N)``; continuity by RK4 substeps, batched over intervals.
 
@@ -124,6 +129,47 @@ class _Transcription:
         tau, u, xs = self.split(z)
         starts = np.vstack((self.x0[None], xs[:-1]))
         return (self.flow(starts, u, self.durations(tau)) - xs).reshape(-1)
+
+    def continuity_structure(self):
+        """Which variables each continuity row depends on (a ``scipy.sparse`` matrix): interval
+        ``k``'s rows on ``τ``, ``u_k``, every coordinate of its start ``x_k`` and their own
+        coordinate of its end ``x_{k+1}``."""
+        from scipy.sparse import lil_matrix
+
+        n, d = self.n, self.dim
+        structure = lil_matrix((n * d, 1 + n + n * d), dtype=bool)
+        for k in range(n):
+            rows = slice(k * d, (k + 1) * d)
+            structure[rows, 0] = True
+            structure[rows, 1 + k] = True
+            if k > 0:
+                structure[rows, 1 + n + (k - 1) * d:1 + n + k * d] = True
+            for j in range(d):
+                structure[k * d + j, 1 + n + k * d + j] = True
+        return structure.tocsr()
+
+    def continuity_jacobian(self, bounds: tuple[np.ndarray, np.ndarray]) -> Callable[[np.ndarray], np.ndarray]:
+        """The Jacobian SLSQP would take of :meth:`continuity` by forward differences, bit for bit,
+        at a few calls of it rather than one per variable.
+
+        SLSQP differences a constraint without a Jacobian one variable at a time (step
+        ``sqrt(eps)``, turned back at a bound). The intervals are independent rows of one batched
+        RK4, so variables that share no row are perturbed together (scipy's grouped differences
+        over :meth:`continuity_structure`): every quotient is the one the one-at-a-time scheme
+        computes (``tests/test_price_of_safety.py`` checks the two are equal).
+        """
+        from scipy.optimize._numdiff import approx_derivative, group_columns
+
+        structure = self.continuity_structure()
+        groups = group_columns(structure)
+        low, high = bounds
+
+        def jacobian(z: np.ndarray) -> np.ndarray:
+            z = np.clip(z, low, high)  # as SLSQP clips before it differences
+            return approx_derivative(self.continuity, z, method="2-point", abs_step=SLSQP_STEP, bounds=bounds,
+                                     sparsity=(structure, groups)).toarray()
+
+        return jacobian
 
     def terminal(self, z: np.ndarray) -> float:
         x_end = torch.from_numpy(self.split(z)[2][-1:].copy())
@@ -237,9 +283,12 @@ def _solve(system: ControlAffineSystem, nodes: np.ndarray, torques: np.ndarray, 
         tau0, tau_bounds = min(max(seed_time - (n - 1) * hold, 1e-3 * hold), hold), (1e-6 * hold, hold)
     z0 = np.concatenate(([tau0], np.clip(torques, low, high), nodes[1:].reshape(-1)))
     bounds = [tau_bounds] + [(low, high)] * n + [(None, None)] * (n * tr.dim)
+    box = (np.array([-np.inf if b[0] is None else b[0] for b in bounds]),
+           np.array([np.inf if b[1] is None else b[1] for b in bounds]))
     res = minimize(lambda z: float(z[0]), z0, jac=lambda z: np.eye(len(z))[0], method="SLSQP", bounds=bounds,
-                   constraints=[{"type": "eq", "fun": tr.continuity}, {"type": "ineq", "fun": tr.terminal}],
-                   options={"maxiter": max_iterations, "ftol": 1e-10})
+                   constraints=[{"type": "eq", "fun": tr.continuity, "jac": tr.continuity_jacobian(box)},
+                                {"type": "ineq", "fun": tr.terminal}],
+                   options={"maxiter": max_iterations, "ftol": 1e-10, "eps": SLSQP_STEP})
     tau, u_opt, _ = tr.split(res.x)
     u_opt = np.clip(u_opt, low, high)
     t_opt = tr.total_time(tau)
