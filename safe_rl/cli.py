@@ -224,11 +224,11 @@ def _reproduce(args: argparse.Namespace) -> int:
 
     from safe_rl.execution.storage import Storage
 
-    out = Storage(args.out)
-    with _ray_lines_to_stderr():
+    with Storage(args.out) as out, _ray_lines_to_stderr():
         summary = reproduce(args.config, out, quick=args.quick, resume=args.resume, workers=args.workers,
                             progress=not args.no_progress, address=args.address, node_wait=args.node_wait)
-    print((out.local / "table1.md").read_text(), end="")
+        table = (out.local / "table1.md").read_text()
+    print(table, end="")
     print(f"training {summary['train_seconds']:.1f} s (this call {summary['train_seconds_this_call']:.1f} s), "
           f"total of this call {summary['total_seconds']:.1f} s; "
           f"wrote {out}/table1.csv, table1.md, fig2.png, fig3.png, fig4.png")
@@ -246,13 +246,16 @@ def _search(args: argparse.Namespace) -> int:
     spec = load_search(args.sweep)
     if not args.no_check and _quick_check([spec.base]):
         return 1
-    with _ray_lines_to_stderr():
-        out = run_search(spec, args.out, address=args.address, workers=args.workers, progress=not args.no_progress)
-    folder = Path(args.out)
+    from safe_rl.execution.storage import Storage
+
+    with Storage(args.out) as storage, _ray_lines_to_stderr():
+        out = run_search(spec, storage, address=args.address, workers=args.workers, progress=not args.no_progress)
+        table = (storage.local / "search.md").read_text()
+    folder = args.out
     if args.json:
         print(json.dumps(out, allow_nan=False))
     else:
-        print((folder / "search.md").read_text(), end="")
+        print(table, end="")
         print(f"{len(out['rows'])} samples; wrote {folder}/search.csv, search.md, best.yaml and the records of each "
               "sample trained to the end")
     return 0
@@ -273,14 +276,14 @@ def _sweep(args: argparse.Namespace) -> int:
             return 1
     from safe_rl.execution.storage import Storage
 
-    out = Storage(args.out)
-    with _ray_lines_to_stderr():
+    with Storage(args.out) as out, _ray_lines_to_stderr():
         rows = run_sweep(args.sweep, out, resume=args.resume, address=args.address, workers=args.workers,
                          progress=not args.no_progress, node_wait=args.node_wait)
+        summary = (out.local / "summary.md").read_text()
     if args.json:
         print(json.dumps([{k: v for k, v in r.items() if k != "curve"} for r in rows], allow_nan=False))
     else:
-        print((out.local / "summary.md").read_text(), end="")
+        print(summary, end="")
         print(f"{len(rows)} points; wrote {out}/summary.csv, summary.md, effects.png and each point's records")
     return 0
 
@@ -554,6 +557,7 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point of the console script; returns the exit status."""
     from safe_rl.errors import CheckpointError, NonFiniteStateError
     from safe_rl.execution.faults import ClusterError
+    from safe_rl.execution.storage import StorageError
 
     args = build_parser().parse_args(argv)
     if args.threads < 1:
@@ -567,7 +571,7 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, CheckpointError) as err:  # ConfigError is a ValueError
         print(f"safe-rl: error: {err}", file=sys.stderr)
         return 2
-    except (NonFiniteStateError, ClusterError) as err:  # not the user's input: the run itself went wrong
+    except (NonFiniteStateError, ClusterError, StorageError) as err:  # not the user's input: the run went wrong
         print(f"safe-rl: error: {err}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:

@@ -10,6 +10,7 @@ a part. Importable without torch (the CLI checks its inputs before any work).
 
 from __future__ import annotations
 
+import json
 import os
 import secrets
 import stat
@@ -114,3 +115,10 @@ def write_atomically(path: str | Path, write: Callable[[BinaryIO], object], *, m
     finally:
         if os.path.lexists(tmp):
             os.unlink(tmp)
+
+
+def write_json(path: str | Path, data) -> None:
+    """``data`` as indented JSON, written whole (:func:`write_atomically`); NaN and infinity are
+    refused (standard JSON has neither), anything else unknown is written as its text."""
+    text = json.dumps(data, indent=1, default=str, allow_nan=False) + "\n"
+    write_atomically(path, lambda fh: fh.write(text.encode()))

@@ -121,8 +121,8 @@ def test_a_lost_node_s_group_resumes_elsewhere_and_no_node_left_is_one_error_tha
         out = tmp_path / "out"
         proc = subprocess.Popen(_command(sweep, out, cluster.address), stdout=subprocess.PIPE,
                                 stderr=subprocess.PIPE, text=True)
-        _wait_for(lambda: sum((out / n / "checkpoint.pt").exists() for n in NAMES) >= 2, proc)
-        time.sleep(0.5)
+        # (while both have checkpointed and neither has finished: node 0's group is then mid-way)
+        _wait_for(lambda: sum((out / n / "checkpoint.pt").exists() for n in NAMES) >= 2 and not _results(out), proc)
         cluster.remove_node(nodes[0])
         stdout, stderr = proc.communicate(timeout=240)
         assert proc.returncode == 0, stderr
@@ -131,7 +131,7 @@ def test_a_lost_node_s_group_resumes_elsewhere_and_no_node_left_is_one_error_tha
         assert len(retried) == 1, rows  # the group of the lost node, started again ...
         assert retried[0]["resumed_from"] >= 1  # ... from its checkpoint, not from scratch
         assert retried[0]["node"] == nodes[1].node_id
-        assert "its node was lost" in stderr
+        assert "its node or process was lost; attempt 2 resumed from its checkpoint" in stderr
         _assert_records_as_alone(sweep, out)
 
         # the last node removed: one line naming what is unfinished, exit 1; a new node and --resume finish

@@ -84,11 +84,14 @@ def test_console_script_help_and_bad_input():
 
 @pytest.mark.slow
 def test_reproduce_quick_writes_table_and_figures(tmp_path):
-    """`safe-rl reproduce --quick` end to end: every artefact, zero violations."""
+    """`safe-rl reproduce --quick` end to end, into a storage URI: every artefact, zero violations."""
     out = tmp_path / "rep"
-    assert main(["reproduce", "--quick", "--out", str(out), "--no-progress", "--workers", "1"]) == 0
+    assert main(["reproduce", "--quick", "--out", f"file://{out}", "--no-progress", "--workers", "1"]) == 0
     for name in ("table1.csv", "table1.md", "fig2.png", "fig3.png", "fig4.png", "timings.json"):
-        assert (out / name).stat().st_size > 0, name
+        assert (out / name).stat().st_size > 0, name  # pushed to the URI ...
+    assert all((out / c / "records.npz").is_file() for c in ("sarsa1", "sarsa2", "sarsa3", "sarsa4", "cacla"))
+    assert list(out.glob("*/checkpoint.pt"))  # ... with the checkpoints the tasks pushed
+    assert not list(out.rglob("*.partial"))
     rows = (out / "table1.csv").read_text().splitlines()
     assert rows[0].startswith("experiment,runs,end_time_mean")
     assert [r.split(",")[0] for r in rows[1:]] == ["sarsa1", "sarsa2", "sarsa3", "sarsa4", "cacla"]

@@ -138,8 +138,8 @@ def test_cli_refuses_bad_files_and_resume_before_ray(tmp_path, capsys):
     (tmp_path / "old" / "search.json").write_text("{}")
     assert main(["sweep", str(good), "--out", str(tmp_path / "old"), "--no-check"]) == 2
     assert "holds a search already" in capsys.readouterr().err
-    assert main(["sweep", str(good), "--out", "s3://bucket/search", "--no-check"]) == 2
-    assert "not a URI" in capsys.readouterr().err
+    assert main(["sweep", str(good), "--out", f"file://{tmp_path / 'full'}", "--no-check"]) == 2
+    assert f"--out file://{tmp_path / 'full'} is not empty" in capsys.readouterr().err  # the URI, not a mirror
     assert not (tmp_path / "o").exists()
 
 
@@ -175,11 +175,11 @@ def _reports(tune_dir: Path, trial: str) -> int:
 
 
 @pytest.mark.slow
-def test_optuna_asha_search_trains_what_train_does(tmp_path, capsys, monkeypatch):
-    monkeypatch.setenv("RAY_ADDRESS", "local")  # local Ray, whatever `ray start` left on this machine
+def test_optuna_asha_search_trains_what_train_does(tmp_path, capsys):
+    """Into a file:// URI, one sample at a time (then seeded TPE and ASHA decide the same on every run)."""
     path = _write(tmp_path, GOOD)
     out = tmp_path / "out"
-    assert main(["sweep", str(path), "--out", str(out), "--workers", "2", "--json"]) == 0
+    assert main(["sweep", str(path), "--out", f"file://{out}", "--workers", "1", "--json"]) == 0
     result = json.loads(capsys.readouterr().out)
     rows, best, saved = result["rows"], result["best"], result["savings"]
     spec = load_search(path)
@@ -210,10 +210,9 @@ def test_optuna_asha_search_trains_what_train_does(tmp_path, capsys, monkeypatch
 
 
 @pytest.mark.long  # (a Tune run of its own: the Optuna + ASHA search is the full suite's)
-def test_random_search_without_scheduler_trains_every_sample(tmp_path, monkeypatch):
+def test_random_search_without_scheduler_trains_every_sample(tmp_path):
     from safe_rl.sweeps import run_search
 
-    monkeypatch.setenv("RAY_ADDRESS", "local")
     data = _with({"overrides": {**GOOD["overrides"], "trials": 3}},
                  {"samples": 2, "algorithm": "random", "scheduler": "none", "metric": {"window": 3}}, drop=("startup",))
     out = run_search(_write(tmp_path, data), tmp_path / "out", workers=1, progress=False)
@@ -225,9 +224,8 @@ def test_random_search_without_scheduler_trains_every_sample(tmp_path, monkeypat
 
 
 @pytest.mark.long  # (a Tune run of its own)
-def test_a_sample_the_config_refuses_stops_the_search_with_its_error(tmp_path, capsys, monkeypatch):
+def test_a_sample_the_config_refuses_stops_the_search_with_its_error(tmp_path, capsys):
     # both ends of the range are valid (multiples of integrator.chunk, 5), the value drawn inside is not
-    monkeypatch.setenv("RAY_ADDRESS", "local")
     data = _with({"overrides": {**GOOD["overrides"], "trials": 2}},
                  {"space": {"integrator.substeps": {"randint": [35, 40]}}, "samples": 1, "algorithm": "random",
                   "scheduler": "none", "metric": {"window": 1}, "seed": 3}, drop=("startup",))

@@ -76,3 +76,46 @@ def test_a_sweep_into_a_uri_folder_of_something_else_is_refused(tmp_path, capsys
     err = capsys.readouterr().err
     assert code == 2 and "not empty" in err and f"file://{tmp_path / 'remote'} " in err  # the URI, not the mirror
     assert sorted(p.name for p in (tmp_path / "remote").iterdir()) == ["notes.txt"]
+
+
+def test_pull_copies_no_link_no_partial_upload_and_nothing_from_outside(tmp_path):
+    remote = tmp_path / "remote"
+    (remote / "p0").mkdir(parents=True)
+    (remote / "p0" / "records.npz").write_bytes(b"ok")
+    (remote / "p0" / ".records.npz.abc.partial").write_bytes(b"half")  # an upload that died
+    secret = tmp_path / "secret.txt"
+    secret.write_text("not yours")
+    (remote / "p0" / "link.txt").symlink_to(secret)  # a link planted in --out
+    (remote / "elsewhere").symlink_to(tmp_path, target_is_directory=True)
+    store = Storage(f"file://{remote}", local=tmp_path / "mirror")
+    store.pull()
+    copied = sorted(str(p.relative_to(store.local)) for p in store.local.rglob("*") if p.is_file())
+    assert copied == ["p0/records.npz"]
+    assert not store.fetch(store.local / "p0" / "link.txt")  # a task does not follow a link either
+
+
+def test_a_uri_fsspec_opens_works_beside_pyarrows_and_the_mirror_is_removed(tmp_path):
+    with Storage("memory://safe_rl_test/out") as store:  # fsspec's in-memory filesystem, through pyarrow
+        assert store.remote
+        path = store.local / "a.txt"
+        path.write_text("x")
+        store.push(path)
+        mirror = store.local
+        other = Storage("memory://safe_rl_test/out", local=tmp_path / "m2")
+        other.pull()
+        assert (other.local / "a.txt").read_text() == "x"
+    assert not mirror.exists()  # the temporary mirror goes with the block; the URI keeps the file
+
+
+def test_an_unwritable_uri_is_a_storage_error_naming_it(tmp_path):
+    from safe_rl.execution.storage import StorageError
+
+    (tmp_path / "remote").mkdir()
+    (tmp_path / "remote" / "a").write_text("a file where the folder should go")
+    store = Storage(f"file://{tmp_path / 'remote'}", local=tmp_path / "mirror")
+    path = store.local / "a" / "b.txt"
+    path.parent.mkdir(parents=True)
+    path.write_text("x")
+    with pytest.raises(StorageError, match=f"file://{tmp_path / 'remote'}: cannot write"):
+        store.push(path)
+    assert (tmp_path / "remote" / "a").read_text() == "a file where the folder should go"  # nothing overwritten

@@ -291,3 +291,35 @@ def test_run_groups_does_the_work_alongside_even_with_nothing_to_train():
     calls = []
     assert run_groups([], [], progress=False, alongside=lambda: calls.append(1)) == []
     assert calls == [1]
+
+
+def _dies_in_a_worker(driver_pid: int, **params):
+    """A system factory that kills the process building it, unless that is the driver."""
+    if os.getpid() != driver_pid:
+        os._exit(1)
+    from safe_rl.systems import Pendulum
+
+    return Pendulum(**params)
+
+
+@pytest.mark.long  # (local Ray and a dying worker: the long checks, which CI runs)
+def test_a_group_whose_process_dies_more_often_than_retried_is_one_cluster_error(tmp_path):
+    """Ray retries a group whose worker dies; with the retries spent, ClusterError names what is
+    unfinished (here: the one group) and the cause, and nothing is raised as Ray's traceback."""
+    import functools
+
+    from safe_rl.execution.engine import run_groups
+    from safe_rl.execution.faults import ClusterError
+    from safe_rl.systems.registry import SYSTEMS
+
+    SYSTEMS["dies_in_a_worker"] = functools.partial(_dies_in_a_worker, os.getpid())
+    try:
+        cfg = ExperimentConfig(name="doomed", algorithm="sarsa", system="dies_in_a_worker", runs=1, trials=2,
+                               compile=False)
+        with pytest.raises(ClusterError) as err:
+            run_groups([[cfg]], [tmp_path / "doomed" / "checkpoint.pt"], progress=False, cpus=1, retries=1)
+        message = str(err.value)
+        assert "group doomed was lost 2 times" in message and "unfinished: doomed" in message
+        assert "--resume" in message and len(message.splitlines()) == 1
+    finally:
+        del SYSTEMS["dies_in_a_worker"]

@@ -26,13 +26,13 @@ shows them on the progress bars.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import os
 import sys
 import tempfile
 import time
-import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Sequence
@@ -61,7 +61,7 @@ class MemberResult:
     trained_with: str  # the group's name
     node: str = ""  # the Ray node id of the attempt that finished
     attempt: int = 1  # 1, or more after the group's node died and Ray started it again
-    resumed_from: int = 0  # trials the finishing attempt found in its checkpoint
+    resumed_from: int = 0  # trials of the whole group (all its runs) the finishing attempt found in its checkpoint
 
 
 def connect(address: str | None = None, cpus: int | None = None) -> dict:
@@ -139,7 +139,6 @@ def _short_ray_temp_dir() -> str | None:
     """
     import contextlib
     import stat
-    import tempfile
 
     root = _ray_temp_root()
     if sys.platform == "win32" or len(os.path.join(root, _RAY_SOCKET_TAIL).encode()) <= AF_UNIX_PATH_MAX:
@@ -184,16 +183,25 @@ def _coordinator():
 
     @ray.remote(num_cpus=0)
     class Coordinator:
-        """``name → (done, total, metrics)`` of every running group, and each group's attempts."""
+        """``name → (done, total, metrics)`` of every running group, each group's attempts and
+        whether it has written a checkpoint in this run."""
 
         def __init__(self) -> None:
             self.state: dict[str, tuple[int, int, dict]] = {}
             self.attempts: dict[str, int] = {}
+            self.checkpoints: set[str] = set()
 
         def begin(self, name: str) -> int:
             """Count an attempt of group ``name``; returns its number (2 and up: a retry)."""
             self.attempts[name] = self.attempts.get(name, 0) + 1
             return self.attempts[name]
+
+        def wrote(self, name: str) -> None:
+            """An attempt of group ``name`` wrote (and pushed) a checkpoint in this run."""
+            self.checkpoints.add(name)
+
+        def checkpointed(self, name: str) -> bool:
+            return name in self.checkpoints
 
         def update(self, name: str, done: int, total: int, metrics: dict) -> None:
             self.state[name] = (done, total, metrics)
@@ -232,17 +240,24 @@ class TrialMetrics:
 
 def train_group(group: Sequence[ExperimentConfig], checkpoint: Path, *, resume: bool, device: str,
                 progress: Callable[[int, int], None] | bool = False, logger=None,
-                storage: Storage | None = None) -> list[MemberResult]:
+                storage: Storage | None = None,
+                on_checkpoint: Callable[[Path], None] | None = None) -> list[MemberResult]:
     """Train one group in this process (what a task runs); resumes from ``checkpoint`` if asked
-    and it exists. With a URI ``storage``, the checkpoint is fetched from it first and every
-    checkpoint written is pushed to it."""
+    and it exists. With a URI ``storage``, the checkpoint is fetched from it first (only when
+    resuming) and every checkpoint written is pushed to it, then ``on_checkpoint(path)`` is called."""
     from safe_rl.training.loop import train_lanes
 
     checkpoint.parent.mkdir(parents=True, exist_ok=True)
-    found = storage.fetch(checkpoint) if storage is not None else checkpoint.is_file()
-    push = storage.push if storage is not None and storage.remote else None
-    results = train_lanes(list(group), device=device, checkpoint=checkpoint, resume=resume and found,
-                          progress=progress, logger=logger, on_checkpoint=push)
+    found = resume and (storage.fetch(checkpoint) if storage is not None else checkpoint.is_file())
+
+    def written(path: Path) -> None:
+        if storage is not None:
+            storage.push(path)
+        if on_checkpoint is not None:
+            on_checkpoint(path)
+
+    results = train_lanes(list(group), device=device, checkpoint=checkpoint, resume=found, progress=progress,
+                          logger=logger, on_checkpoint=written)
     return [MemberResult(r.config, r.records, r.seconds, r.env_steps, r.lane_steps, group_name(group),
                          resumed_from=r.resumed_from) for r in results]
 
@@ -254,7 +269,9 @@ def _task(group, checkpoint: str, resume: bool, device: str, coordinator, driver
     ``checkpoint`` is a path, or with ``storage_uri`` a path relative to it: the task then works
     on a temporary folder of its node, fetching and pushing the checkpoint (see :mod:`.storage`).
     A retry (Ray starts the task again after its node died) resumes from the group's checkpoint
-    whatever ``resume`` says: the first attempt wrote it in this run.
+    whatever ``resume`` says if an earlier attempt of this run wrote one (the coordinator is told
+    of every checkpoint written); otherwise it starts over, as the first attempt did, and never
+    takes a checkpoint an earlier run left.
 
     ``driver_path`` and ``systems`` come from :func:`worker_context`.
     """
@@ -276,11 +293,12 @@ def _task(group, checkpoint: str, resume: bool, device: str, coordinator, driver
             coordinator.update.remote(name, done, total_, metrics.as_dict())
 
     coordinator.update.remote(name, 0, total, metrics.as_dict())
+    resume = resume or (attempt > 1 and ray.get(coordinator.checkpointed.remote(name)))
     with tempfile.TemporaryDirectory(prefix="safe_rl-task-") as scratch:
         storage = Storage(storage_uri, local=scratch) if storage_uri is not None else None
         path = storage.local / checkpoint if storage is not None else Path(checkpoint)
-        results = train_group(group, path, resume=resume or attempt > 1, device=device, progress=report,
-                              logger=metrics, storage=storage)
+        results = train_group(group, path, resume=resume, device=device, progress=report, logger=metrics,
+                              storage=storage, on_checkpoint=lambda _: coordinator.wrote.remote(name))
     node = ray.get_runtime_context().get_node_id()
     return [dataclasses.replace(r, node=node, attempt=attempt) for r in results]
 
@@ -392,12 +410,15 @@ def run_groups(groups: Sequence[Sequence[ExperimentConfig]], checkpoints: Sequen
                     raise err.as_instanceof_cause() from None
                 except ray.exceptions.RayError as err:  # the node or process died more often than retried
                     pending[ref] = group
-                    raise ClusterError(_unfinished(f"group {group_name(group)} failed {retries + 1} times "
-                                                   f"({type(err).__name__})", pending, queue)) from None
-                for r in member_results:
-                    if r.attempt > 1:
-                        log.warning("group %s: its node was lost; attempt %d resumed from trial %d of its "
-                                    "checkpoint", r.trained_with, r.attempt, r.resumed_from)
+                    cause = (str(err).strip().splitlines() or [""])[0]
+                    raise ClusterError(_unfinished(f"group {group_name(group)} was lost {retries + 1} times "
+                                                   f"({type(err).__name__}: {cause})", pending, queue)) from None
+                first = member_results[0]
+                if first.attempt > 1:
+                    how = (f"resumed from its checkpoint ({first.resumed_from} trials of its runs done)"
+                           if first.resumed_from else "started over (it had written no checkpoint)")
+                    log.warning("group %s: its node or process was lost; attempt %d %s", first.trained_with,
+                                first.attempt, how)
                 results += member_results
                 if on_result is not None:
                     on_result(member_results)

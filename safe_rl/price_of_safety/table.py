@@ -129,7 +129,8 @@ def _extremal_row(system, cache, use_cache, run, horizon, directions) -> tuple[B
     kind = ("global optimum" if r["exhaustive"] else "achieved") if confirmed else "unconfirmed"
     fan = (f"dense fan of {r['directions']} costate directions" if r["exhaustive"]
            else f"{r['directions']} sampled costate directions (not exhaustive)")
-    detail = (f"Pontryagin extremals, {fan}, {r['entered']} entered; bang-bang, {len(r['switch_times'])} switches;"
+    detail = (f"Pontryagin extremals, {fan}, {r['entered']} entered before the fastest basins were known; "
+              f"bang-bang, {len(r['switch_times'])} switches;"
               f" solve_ivp replay of the arcs {r['replayed_time']:.4f} s"
               + ("" if confirmed else " (the replay does not confirm the scan's entry)"))
     return Bound(EXTREMAL_LABEL, r["end_time"], kind, detail, "time_optimal"), r

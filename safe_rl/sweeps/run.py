@@ -25,7 +25,7 @@ import logging
 import os
 from pathlib import Path
 
-from safe_rl.files import read_regular_file, write_atomically
+from safe_rl.files import read_regular_file, write_json
 from safe_rl.execution.engine import MemberResult, connect
 from safe_rl.execution.faults import NODE_WAIT_SECONDS
 from safe_rl.execution.runner import experiment_paths, train_planned, write_records
@@ -38,11 +38,6 @@ log = logging.getLogger(__name__)
 MANIFEST = "sweep.json"
 #: a manifest or a point's result.json is a few kB: a larger one (or a device, a FIFO) is not ours
 MAX_MANIFEST_BYTES = 10_000_000
-
-
-def _write_json(path: Path, data) -> None:
-    text = json.dumps(data, indent=1, default=str, allow_nan=False) + "\n"
-    write_atomically(path, lambda fh: fh.write(text.encode()))
 
 
 def _manifest(sweep: Sweep) -> dict:
@@ -120,7 +115,7 @@ def run_sweep(path: str | Path, out_dir: str | Path | Storage, *, resume: bool =
     except OSError as err:
         raise ValueError(f"--out {storage}: cannot create it ({err.strerror})") from None
     if not (out_dir / MANIFEST).exists():
-        _write_json(out_dir / MANIFEST, _manifest(sweep))
+        write_json(out_dir / MANIFEST, _manifest(sweep))
         storage.push(out_dir / MANIFEST)
     by_name = {p.name: p for p in sweep.points}
     todo = [p for p in sweep.points if finished(out_dir, p) is None]
@@ -130,7 +125,7 @@ def run_sweep(path: str | Path, out_dir: str | Path | Storage, *, resume: bool =
         write_records(storage, results)
         for r in results:
             folder = experiment_paths(out_dir, r.config.name)[0].parent
-            _write_json(folder / "result.json", {**point_row(by_name[r.config.name], r.records, r.seconds,
+            write_json(folder / "result.json", {**point_row(by_name[r.config.name], r.records, r.seconds,
                                                              sweep.swept),
                                                  "node": r.node, "attempt": r.attempt, "resumed_from": r.resumed_from})
             storage.push(folder / "result.json")  # last: a point with a result.json is finished

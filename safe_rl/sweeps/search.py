@@ -40,8 +40,10 @@ from typing import Any, Callable
 import yaml
 
 from safe_rl.execution.engine import connect, prepare_worker, worker_context
+from safe_rl.execution.faults import ClusterError
 from safe_rl.execution.runner import experiment_paths
-from safe_rl.files import write_atomically
+from safe_rl.execution.storage import Storage
+from safe_rl.files import write_atomically, write_json
 from safe_rl.sweeps.report import cell
 from safe_rl.sweeps.search_spec import SearchSpec, load_search
 from safe_rl.training.config import ExperimentConfig
@@ -241,22 +243,15 @@ def _progress(spec: SearchSpec):
     return SearchProgress()
 
 
-def _check_out(out_dir: str | Path, spec: SearchSpec) -> None:
-    """Refuse a URI, a file, a folder holding a search, or any other non-empty folder."""
-    from safe_rl.execution.storage import is_uri
-
-    if not str(out_dir).strip():
-        raise ValueError("--out must name a folder, got ''")
-    if is_uri(out_dir):
-        raise ValueError(f"--out {out_dir}: a search writes to a folder (Tune's experiment and the tables under it), "
-                         "not a URI")
-    out_dir = Path(out_dir)
+def _check_out(out_dir: Path, spec: SearchSpec, shown: str) -> None:
+    """Refuse a file, a folder holding a search, or any other non-empty folder (``shown``: how to
+    name the folder, e.g. the URI it mirrors)."""
     if out_dir.exists() and not out_dir.is_dir():
-        raise ValueError(f"--out {out_dir} is a file, not a folder")
+        raise ValueError(f"--out {shown} is a file, not a folder")
     if (out_dir / MANIFEST).exists():
-        raise ValueError(f"{out_dir} holds a search already; a search does not resume: give a new folder")
+        raise ValueError(f"{shown} holds a search already; a search does not resume: give a new folder")
     if out_dir.is_dir() and any(out_dir.iterdir()):
-        raise ValueError(f"--out {out_dir} is not empty; give a new folder for a new search")
+        raise ValueError(f"--out {shown} is not empty; give a new folder for a new search")
     for i in range(spec.samples):  # every sample's folder inside --out, before anything is written
         experiment_paths(out_dir, sample_name(spec, i))
 
@@ -285,16 +280,21 @@ def _write_text(path: Path, text: str) -> None:
     write_atomically(path, lambda fh: fh.write(text.encode()))
 
 
-def _write_json(path: Path, data: Any) -> None:
-    _write_text(path, json.dumps(data, indent=1, default=str, allow_nan=False) + "\n")
-
-
 def _error_of(result):
     """The exception a Tune trial raised itself (a ``ConfigError`` stays one line naming the file and
-    the sample; a ``NonFiniteStateError`` stays one), not Ray's wrapper with the remote traceback."""
+    the sample; a ``NonFiniteStateError`` stays one), not Ray's wrapper with the remote traceback;
+    a sample that Ray lost (its node or process died) is a :class:`~safe_rl.execution.faults.ClusterError`."""
+    import ray
+
     err = result.error
     cause = getattr(err, "cause", None)  # a RayTaskError carries the trial's own exception
-    return cause if isinstance(cause, Exception) else err
+    if isinstance(cause, Exception):
+        return cause
+    if isinstance(err, ray.exceptions.RayError) and not isinstance(err, ray.exceptions.RayTaskError):
+        first = str(err).strip().splitlines()[0] if str(err).strip() else ""
+        return ClusterError(f"a sample of the search was lost ({type(err).__name__}: {first}); a search does not "
+                            "resume: run it again into a new folder")
+    return err
 
 
 def _created(result) -> int:
@@ -411,7 +411,7 @@ def write_table(spec: SearchSpec, rows: list[dict], best: dict, saved: dict, out
     _write_text(out_dir / "search.md", "\n".join(lines) + "\n")
 
 
-def run_search(search: str | Path | SearchSpec, out_dir: str | Path, *, address: str | None = None,
+def run_search(search: str | Path | SearchSpec, out_dir: str | Path | Storage, *, address: str | None = None,
                workers: int | None = None, progress: bool = True) -> dict:
     """Run the search file ``search`` (a path, or one loaded by
     :func:`~safe_rl.sweeps.search_spec.load_search`) on Ray Tune into ``out_dir``.
@@ -429,15 +429,20 @@ def run_search(search: str | Path | SearchSpec, out_dir: str | Path, *, address:
     from ray import tune
 
     spec = search if isinstance(search, SearchSpec) else load_search(search)
-    _check_out(out_dir, spec)
-    out_dir = Path(out_dir)
+    storage = out_dir if isinstance(out_dir, Storage) else Storage(out_dir)
+    storage.pull()
+    out_dir = storage.local
+    _check_out(out_dir, spec, shown=str(storage))
     cpus = workers or (None if address else max(1, os.cpu_count() or 1))
     cores = max(1, int(connect(address, workers if address else cpus).get("CPU", 1)))
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
     except OSError as err:
-        raise ValueError(f"--out {out_dir}: cannot create it ({err.strerror})") from None
-    _write_json(out_dir / MANIFEST, spec.manifest())
+        raise ValueError(f"--out {storage}: cannot create it ({err.strerror})") from None
+    write_json(out_dir / MANIFEST, spec.manifest())
+    storage.push(out_dir / MANIFEST)
+    # Tune writes its experiment where every node reaches it: the URI itself, or the folder
+    tune_path = f"{storage.out.rstrip('/')}/tune" if storage.remote else str((out_dir / "tune").resolve())
     driver_path, systems = worker_context([spec.base.system])
     trainable = tune.with_resources(
         tune.with_parameters(train_sample, spec=spec, driver_path=driver_path, systems=systems), {"cpu": 1})
@@ -445,7 +450,7 @@ def run_search(search: str | Path | SearchSpec, out_dir: str | Path, *, address:
         trainable, param_space=tune_space(spec),
         tune_config=tune.TuneConfig(metric=METRIC, mode="min", search_alg=_searcher(spec, cores),
                                     scheduler=_scheduler(spec), num_samples=spec.samples, reuse_actors=True),
-        run_config=tune.RunConfig(name=TUNE_NAME, storage_path=str((out_dir / "tune").resolve()), verbose=0,
+        run_config=tune.RunConfig(name=TUNE_NAME, storage_path=tune_path, verbose=0,
                                   callbacks=[_progress(spec)] if progress else None,
                                   failure_config=tune.FailureConfig(max_failures=0, fail_fast=True)))
     with _quiet_tune():
@@ -458,5 +463,6 @@ def run_search(search: str | Path | SearchSpec, out_dir: str | Path, *, address:
     saved = savings(spec, rows)
     write_table(spec, rows, best, saved, out_dir)
     out = {"digest": spec.digest, "rows": rows, "best": best, "savings": saved}
-    _write_json(out_dir / "result.json", out)
+    write_json(out_dir / "result.json", out)
+    storage.push_all()  # the tables, best.yaml, result.json and the records, to a URI
     return out
