@@ -124,7 +124,7 @@ TINY = ("overrides: {runs: 2, trials: 4, checkpoint_every: 2, integrator.compile
         "vary: {rbf.width_scale: [2.0]}\ngrid: {seed: [3, 4]}\n")
 
 
-@pytest.mark.slow
+@pytest.mark.long  # (local Ray: the cluster tests run the sweep command in the full suite)
 def test_tiny_sweep_on_local_ray_tabulates_every_point(tmp_path, capsys):
     """Points train as Ray tasks; each gets records, a result and a summary row; then a rerun is refused."""
     path = _sweep(tmp_path, TINY)

@@ -24,7 +24,7 @@ def plugin(tmp_path, monkeypatch):
         SYSTEMS.pop(name)
 
 
-@pytest.mark.slow
+@pytest.mark.long  # (train, evaluate and bound of a plug-in: the long checks, which CI runs)
 def test_module_class_name_trains_evaluates_and_bounds(plugin, tmp_path, capsys):
     cfg = tmp_path / "exp.yaml"
     cfg.write_text(f"name: plug\nalgorithm: cacla\nsystem: '{plugin}'\nruns: 2\ntrials: 3\ngamma: 0.9\n"

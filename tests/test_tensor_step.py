@@ -90,7 +90,8 @@ def _cfg(algorithm: str, system: str = "pendulum") -> ExperimentConfig:
 
 @pytest.mark.slow
 @pytest.mark.parametrize("algorithm, system", [("sarsa", "pendulum"), ("cacla", "pendulum"),
-                                               ("cacla", "pendulum-dopri5"), ("cacla", "double_integrator")])
+                                               ("cacla", "pendulum-dopri5"),
+                                               pytest.param("cacla", "double_integrator", marks=pytest.mark.long)])
 def test_the_compiled_step_equals_the_eager_step(algorithm, system, tmp_path):
     cfg = _cfg(algorithm, system)
     _same_records(train(cfg, progress=False).records,

@@ -176,7 +176,7 @@ def test_zero_violations_for_any_action_from_any_state(lanes, method):
     assert (out["lyapunov_decrease"][outside_goal] > -1e-9).all()
 
 
-@pytest.mark.slow
+@pytest.mark.long  # (whole trials: the long checks, which CI runs)
 def test_adversarial_policy_over_whole_trials():
     """An agent that flips between garbage and extremes for 300 steps never breaks the constraint."""
     env = constrained(8, integrator=IntegratorConfig(method="rk4"))
