@@ -61,3 +61,15 @@ def _private_result_cache(tmp_path_factory):
         os.environ.pop("SAFE_RL_CACHE", None)
     else:
         os.environ["SAFE_RL_CACHE"] = old
+
+
+@pytest.fixture(autouse=True)
+def _no_ray_left_running():
+    """A test that started Ray in this process (through the API, not the CLI, which disconnects
+    itself) shuts it down after: a Ray left running prints its own late lines into the next test."""
+    yield
+    import sys
+
+    ray = sys.modules.get("ray")
+    if ray is not None and ray.is_initialized():
+        ray.shutdown()
