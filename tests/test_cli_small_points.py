@@ -52,6 +52,7 @@ def test_trials_below_two_say_why(tiny, capsys):
         load_experiment(tiny)
 
 
+@pytest.mark.slow  # (a whole training run through the CLI)
 def test_train_without_out_says_where_it_writes(tiny, capsys):
     assert main(["train", str(tiny), "--no-progress", "--json", "--no-check"]) == 0
     captured = capsys.readouterr()
@@ -62,6 +63,7 @@ def test_train_without_out_says_where_it_writes(tiny, capsys):
     assert "no --out given" not in capsys.readouterr().err
 
 
+@pytest.mark.slow  # (a whole training run through the CLI)
 def test_the_summary_after_resume_is_the_whole_runs_time(tiny, monkeypatch, capsys):
     real_train = safe_rl.training.train
 

@@ -16,7 +16,7 @@ Examples:
     >>> import os, tempfile
     >>> os.environ["SAFE_RL_CACHE"] = tempfile.mkdtemp()
     >>> from safe_rl.price_of_safety import price_of_safety
-    >>> rows = price_of_safety("pendulum", time_optimal=False)  # the cheap rows only
+    >>> rows = price_of_safety("pendulum", time_optimal=False, family_values=5)  # the cheap rows, a few seconds
     >>> [r.key for r in rows]
     ['energy_lower_bound', 'best_constant', 'safe_family']
 """
