@@ -262,7 +262,7 @@ def _search(args: argparse.Namespace) -> int:
 
 
 def _sweep(args: argparse.Namespace) -> int:
-    from safe_rl.execution.engine import check_workers
+    from safe_rl.execution.ray_session import check_workers
     from safe_rl.sweeps import run_sweep
     from safe_rl.sweeps.search_spec import is_search
 

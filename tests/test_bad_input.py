@@ -416,7 +416,7 @@ def test_workers_below_one_are_refused(tmp_path, capsys, argv, workers):
 
 def test_the_library_refuses_workers_below_one(tmp_path):
     from safe_rl.reproduction import reproduce
-    from safe_rl.execution.engine import connect
+    from safe_rl.execution.ray_session import connect
 
     for bad in (0, -2, True, 1.5):
         with pytest.raises(ValueError, match="--workers must be an integer >= 1"):
@@ -522,17 +522,17 @@ def test_local_ray_starts_under_a_long_tmpdir(tmp_path):
 
 
 def test_a_short_tmpdir_leaves_ray_alone(monkeypatch):
-    from safe_rl.execution import engine
+    from safe_rl.execution import ray_session
 
     monkeypatch.delenv("RAY_TMPDIR", raising=False)
     monkeypatch.setenv("TMPDIR", "/tmp")
-    assert engine._short_ray_temp_dir() is None
+    assert ray_session._short_ray_temp_dir() is None
     monkeypatch.setenv("RAY_TMPDIR", "/tmp/" + "r" * 80)  # Ray's own variable comes first
-    folder = engine._short_ray_temp_dir()
-    assert folder is not None and len(os.path.join(folder, engine._RAY_SOCKET_TAIL)) <= engine.AF_UNIX_PATH_MAX
+    folder = ray_session._short_ray_temp_dir()
+    assert folder is not None and len(os.path.join(folder, ray_session._RAY_SOCKET_TAIL)) <= ray_session.AF_UNIX_PATH_MAX
     info = os.lstat(folder)
     assert stat.S_ISDIR(info.st_mode) and info.st_uid == os.getuid()
-    assert engine._short_ray_temp_dir() == folder  # the same folder next time, not one more
+    assert ray_session._short_ray_temp_dir() == folder  # the same folder next time, not one more
 
 
 def test_a_sweep_manifest_that_is_a_fifo_or_a_device_is_refused_on_resume(tmp_path, capsys):

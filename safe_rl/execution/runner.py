@@ -8,8 +8,9 @@ import time
 from pathlib import Path
 from typing import Callable
 
-from safe_rl.execution.engine import MemberResult, connect, run_groups
+from safe_rl.execution.engine import MemberResult, run_groups
 from safe_rl.execution.faults import NODE_WAIT_SECONDS
+from safe_rl.execution.ray_session import connect
 from safe_rl.execution.schedule import group_cost, plan
 from safe_rl.execution.storage import Storage
 from safe_rl.training.config import ExperimentConfig
@@ -82,7 +83,7 @@ def run_suite(configs: list[ExperimentConfig], out: str | Path | Storage, *, res
     ``share_lanes=False`` runs every experiment in its own env. ``alongside`` is called
     once in this process while the experiments train (see :func:`~safe_rl.execution.engine.run_groups`).
     """
-    storage = out if isinstance(out, Storage) else Storage(out)
+    storage = Storage.of(out)
     if address is None:
         workers = workers or max(1, os.cpu_count() or 1)
     connect(address, workers)  # a bad --address fails before anything is written

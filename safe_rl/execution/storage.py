@@ -83,6 +83,18 @@ class Storage:
         self._own_mirror = local is None
         self.local = Path(local) if local is not None else Path(tempfile.mkdtemp(prefix="safe_rl-out-"))
 
+    @classmethod
+    def of(cls, out: "str | Path | Storage") -> "Storage":
+        """``out`` itself if it is a :class:`Storage`, else the storage it names."""
+        return out if isinstance(out, Storage) else cls(out)
+
+    def for_task(self, path: Path) -> tuple[str, str | None]:
+        """How a task on any node reaches the local ``path``: ``(path relative to the URI, URI)``,
+        or ``(path, None)`` for a folder."""
+        if not self.remote:
+            return str(path), None
+        return str(Path(path).resolve().relative_to(self.local.resolve())), self.spec()
+
     def close(self) -> None:
         """Remove the temporary mirror this object made (the URI keeps every file)."""
         if self.remote and self._own_mirror:

@@ -7,8 +7,8 @@ import logging
 import time
 from pathlib import Path
 
-from safe_rl.execution.engine import check_workers
 from safe_rl.execution.faults import NODE_WAIT_SECONDS
+from safe_rl.execution.ray_session import check_workers
 from safe_rl.execution.runner import load_records, quick_configs, run_suite
 from safe_rl.execution.storage import Storage
 from safe_rl.reproduction.report import table_rows, write_figures, write_table
@@ -37,7 +37,7 @@ def reproduce(suite_path: str | Path, out_dir: str | Path | Storage, *, quick: b
     suite, configs = load_suite(suite_path)
     if quick:
         configs = quick_configs(configs)
-    storage = out_dir if isinstance(out_dir, Storage) else Storage(out_dir)
+    storage = Storage.of(out_dir)
     storage.pull()
     out_dir = storage.local
     earlier = _earlier_train_seconds(out_dir) if resume else 0.0

@@ -26,8 +26,9 @@ import os
 from pathlib import Path
 
 from safe_rl.files import read_regular_file, write_json
-from safe_rl.execution.engine import MemberResult, connect
+from safe_rl.execution.engine import MemberResult
 from safe_rl.execution.faults import NODE_WAIT_SECONDS
+from safe_rl.execution.ray_session import connect
 from safe_rl.execution.runner import experiment_paths, train_planned, write_records
 from safe_rl.execution.storage import Storage
 from safe_rl.sweeps.report import paper_fit, point_row, write_effects, write_paper_fit, write_summary
@@ -102,7 +103,7 @@ def run_sweep(path: str | Path, out_dir: str | Path | Storage, *, resume: bool =
         >>> rows = run_sweep("configs/sweeps/smoke.yaml", "/tmp/smoke-sweep")  # doctest: +SKIP
     """
     sweep = load_sweep(path)
-    storage = out_dir if isinstance(out_dir, Storage) else Storage(out_dir)
+    storage = Storage.of(out_dir)
     storage.pull()
     out_dir = storage.local
     _check_out(out_dir, sweep, resume, shown=str(storage))
