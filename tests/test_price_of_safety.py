@@ -37,10 +37,16 @@ def test_costate_equation_is_minus_the_hamiltonian_gradient():
     assert not exhaustive4 and dirs4.shape == (64, 4)
 
 
-def test_extremal_scan_hits_the_double_integrator_closed_form():
+@pytest.fixture(scope="module")
+def di_extremal():
+    """The double integrator's extremal scan (720 directions, eager), shared by the tests that read it."""
+    return time_optimal_by_extremals(DoubleIntegrator(), directions=720, horizon=3.0)
+
+
+def test_extremal_scan_hits_the_double_integrator_closed_form(di_extremal):
     di = DoubleIntegrator()
     exact = double_integrator_time_optimal(di)["to_goal"]
-    r = time_optimal_by_extremals(di, directions=720, horizon=3.0)
+    r = di_extremal
     assert r.exhaustive and len(r.switch_times) == 1  # bang-bang with one switch, as the closed form
     assert abs(r.end_time - exact) < 5e-3
     assert abs(r.replayed_time - exact) < 5e-3  # solve_ivp under the same arcs
@@ -48,16 +54,16 @@ def test_extremal_scan_hits_the_double_integrator_closed_form():
     assert r.end_time >= exact - 1e-3
 
 
-def test_bang_bang_replay_misses_when_the_switch_is_wrong():
+def test_bang_bang_replay_misses_when_the_switch_is_wrong(di_extremal):
     di = DoubleIntegrator()
-    r = time_optimal_by_extremals(di, directions=720, horizon=3.0)
+    r = di_extremal
     assert math.isinf(bang_bang_replay(di, [r.switch_times[0] + 0.3], r.torques, 3.0))
 
 
 @pytest.mark.slow
-def test_hold_optimum_is_never_below_the_continuous_one():
+def test_hold_optimum_is_never_below_the_continuous_one(di_extremal):
     di = DoubleIntegrator()
-    r = time_optimal_by_extremals(di, directions=720, horizon=3.0)
+    r = di_extremal
     hold = zero_order_hold_solve(di, r.switch_times, r.torques, r.end_time)
     assert hold.converged
     assert r.end_time - 1e-6 <= hold.end_time < r.end_time + 0.05  # 10 Hz decisions cost a few ms here
@@ -201,6 +207,48 @@ def test_grouped_continuity_jacobian_is_slsqps_one_at_a_time_jacobian_bit_for_bi
         dense = approx_derivative(tr.continuity, z, method="2-point", abs_step=SLSQP_STEP, bounds=box)
         grouped = tr.continuity_jacobian(box)(z)
         assert np.array_equal(dense, grouped), np.abs(dense - grouped).max()
+
+
+def test_a_lanes_recorded_arcs_in_a_fan_are_those_of_its_direction_scanned_alone():
+    """The arcs the finest fan records for a lane (where the fastest extremal's come from) are
+    the switch times and torques of that direction scanned by itself, to rounding."""
+    from safe_rl.price_of_safety.extremals import scan_extremals
+
+    di = DoubleIntegrator()
+    dirs, _ = costate_directions(2, 360)
+    entry, switching = scan_extremals(di, dirs, 3.0, 0.01, record=True)
+    lanes = [i for i in range(0, 360, 7) if switching.arcs(i)[0]][:3] + [int(np.argmin(entry.numpy()))]
+    assert len(lanes) == 4
+    for lane in lanes:
+        alone_entry, alone = scan_extremals(di, dirs[lane:lane + 1], 3.0, 0.01, record=True)
+        switches, torques = switching.arcs(lane)
+        alone_switches, alone_torques = alone.arcs(0)
+        assert torques == alone_torques and len(torques) == len(switches) + 1
+        np.testing.assert_allclose(switches, alone_switches, rtol=0, atol=1e-12)
+        assert float(alone_entry[0]) == pytest.approx(float(entry[lane]), abs=1e-12, nan_ok=True) or (
+            math.isinf(float(alone_entry[0])) and math.isinf(float(entry[lane])))
+    # a lane that entered the goal has no switch after its entry
+    first = int(np.argmin(entry.numpy()))
+    assert math.isfinite(float(entry[first])) and all(t < float(entry[first]) for t in switching.arcs(first)[0])
+
+
+@pytest.mark.long
+def test_the_compiled_scan_is_the_eager_scan():
+    """The scan's node under torch.compile (what a large fan runs) finds what the eager node finds:
+    the same entries to rounding, the same basins and the same arcs."""
+    from safe_rl.price_of_safety.extremals import _basins, scan_extremals
+
+    p_sys = Pendulum()
+    dirs, _ = costate_directions(2, 600)
+    eager, eager_sw = scan_extremals(p_sys, dirs, 17.5, 0.01, record=True, compile=False)
+    compiled, compiled_sw = scan_extremals(p_sys, dirs, 17.5, 0.01, record=True, compile=True)
+    both = torch.isfinite(eager)
+    assert bool(both.any()) and torch.equal(both, torch.isfinite(compiled))
+    torch.testing.assert_close(compiled[both], eager[both], rtol=0, atol=1e-9)
+    assert _basins(compiled.numpy(), 4) == _basins(eager.numpy(), 4)
+    for lane in _basins(eager.numpy(), 4):
+        assert compiled_sw.arcs(lane)[1] == eager_sw.arcs(lane)[1]
+        np.testing.assert_allclose(compiled_sw.arcs(lane)[0], eager_sw.arcs(lane)[0], rtol=0, atol=1e-9)
 
 
 def test_a_scan_that_stops_once_the_fastest_basins_are_known_finds_what_the_whole_scan_finds():

@@ -30,6 +30,7 @@ Examples:
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 from typing import Callable
@@ -65,25 +66,21 @@ def hamiltonian_field(system: ControlAffineSystem, x: torch.Tensor, p: torch.Ten
     """``(ẋ, ṗ, pᵀg)`` of the minimum-time extremal through ``(x, p)``, all ``(N, ·)``.
 
     ``u`` defaults to the bang-bang minimiser of ``H``; ``ṗ = −∂H/∂x`` with ``u`` held (it is
-    piecewise constant), by autograd of the system's own ``f`` and ``g``.
+    piecewise constant): one vector-Jacobian product of the system's own ``f + g·u``
+    (``torch.func.vjp``, which ``torch.compile`` traces; zero where ``ẋ`` does not depend on ``x``).
     """
     low, high = system.control_low.to(x), system.control_high.to(x)
     if system.control_dim != 1:
         raise ValueError(f"the extremal field handles one control input, got {system.control_dim}")
-    with torch.enable_grad():
-        xg = x.detach().requires_grad_(True)
-        g = system.g(xg)[..., 0]  # (N, n): the one input's column
-        s = (p * g).sum(-1, keepdim=True)  # (N, 1) switching function pᵀg
-        if u is None:
-            u = _bang(s.detach(), low, high)
-        xdot = system.f(xg) + g * u
-        if xdot.requires_grad:  # ∂H/∂x = (∂ẋ/∂x)ᵀ p: one vector-Jacobian product
-            (dh_dx,) = torch.autograd.grad(xdot, xg, grad_outputs=p, allow_unused=True)
-        else:  # dynamics that do not depend on the state (e.g. ẋ = u): the costate is constant
-            dh_dx = None
-    if dh_dx is None:
-        dh_dx = torch.zeros_like(x)
-    return xdot.detach(), -dh_dx, s.detach()
+    s = (p * system.g(x)[..., 0]).sum(-1, keepdim=True)  # (N, 1) switching function pᵀg
+    held = _bang(s, low, high) if u is None else u
+
+    def xdot_of(state: torch.Tensor) -> torch.Tensor:
+        return system.f(state) + system.g(state)[..., 0] * held
+
+    xdot, vjp = torch.func.vjp(xdot_of, x)
+    (dh_dx,) = vjp(p)  # ∂H/∂x = (∂ẋ/∂x)ᵀ p
+    return xdot, -dh_dx, s
 
 
 def costate_directions(n: int, count: int, dtype=torch.float64) -> tuple[torch.Tensor, bool]:
@@ -102,16 +99,17 @@ def costate_directions(n: int, count: int, dtype=torch.float64) -> tuple[torch.T
 
 
 def extremal_rk4_step(system: ControlAffineSystem, x: torch.Tensor, p: torch.Tensor,
-                      step: float) -> tuple[torch.Tensor, torch.Tensor]:
+                      step: float, first: tuple[torch.Tensor, torch.Tensor] | None = None
+                      ) -> tuple[torch.Tensor, torch.Tensor]:
     """One classical RK4 step of the state–costate field (:func:`hamiltonian_field`).
 
     The same step as :func:`safe_rl.integration.rk4.integrate_rk4` with one substep on the
     field of ``(x, p)`` (``tests/test_price_of_safety.py`` holds them equal), written out here
     because the scan renormalises ``p`` after every step: the first stage is evaluated at the
-    renormalised costate, which the integrator's reuse of its last stage cannot do, and the
-    integrator's per-call overhead would dominate a one-step call.
+    renormalised costate (``first``: that stage, already evaluated), which the integrator's reuse
+    of its last stage cannot do.
     """
-    k1x, k1p, _ = hamiltonian_field(system, x, p)
+    k1x, k1p = first if first is not None else hamiltonian_field(system, x, p)[:2]
     k2x, k2p, _ = hamiltonian_field(system, x + 0.5 * step * k1x, p + 0.5 * step * k1p)
     k3x, k3p, _ = hamiltonian_field(system, x + 0.5 * step * k2x, p + 0.5 * step * k2p)
     k4x, k4p, _ = hamiltonian_field(system, x + step * k3x, p + step * k3p)
@@ -119,52 +117,97 @@ def extremal_rk4_step(system: ControlAffineSystem, x: torch.Tensor, p: torch.Ten
             p + step / 6 * (k1p + 2 * k2p + 2 * k3p + k4p))
 
 
+def extremal_advance(system: ControlAffineSystem, step: float, x: torch.Tensor, p: torch.Tensor,
+                     k1x: torch.Tensor, k1p: torch.Tensor):
+    """One node of the scan: the RK4 step from ``(x, p)`` (first stage ``(k1x, k1p)``), the costate
+    renormalised, and at the new node its field (the next step's first stage), switching function
+    and goal event: ``(x, p, k1x, k1p, s, event)``. Pure tensors, so it compiles as one graph."""
+    x, p = extremal_rk4_step(system, x, p, step, (k1x, k1p))
+    p = p / p.norm(dim=-1, keepdim=True)
+    k1x, k1p, s = hamiltonian_field(system, x, p)
+    return x, p, k1x, k1p, s, system.goal_event(x)
+
+
+#: lane-steps of a scan from which :func:`scan_extremals` compiles its node by default (the
+#: compile, seconds once, is repaid many times over; smaller scans run eagerly)
+COMPILE_LANE_STEPS = 10_000_000
+
+
+@dataclass
+class Switching:
+    """The switching function ``pᵀg`` of every lane of a recorded scan at each of its nodes."""
+
+    values: torch.Tensor  # (N, nodes): node 0 is the start
+    entered_at: torch.Tensor  # (N,) the step in which each lane entered the goal (-1: not within the scan)
+    step: float
+    low: float
+    high: float
+
+    def arcs(self, lane: int) -> tuple[list[float], list[float]]:
+        """``(switch_times, torques)`` of ``lane``'s bang-bang control up to its goal entry: each
+        sign change of ``pᵀg`` between two nodes located by linear interpolation, the torque
+        after it the one that minimises ``pᵀg·u`` there."""
+        last = int(self.entered_at[lane])
+        s = self.values[lane, : (last + 1 if last >= 0 else self.values.shape[1])].tolist()
+        torques = [self.low if s[0] > 0 else self.high]
+        switches = []
+        for i in range(len(s) - 1):
+            if s[i + 1] * s[i] < 0:
+                switches.append((i + s[i] / (s[i] - s[i + 1])) * self.step)
+                torques.append(self.low if s[i + 1] > 0 else self.high)
+        return switches, torques
+
+
 @torch.no_grad()
 def scan_extremals(system: ControlAffineSystem, directions: torch.Tensor, horizon: float, step: float,
-                   *, record: bool = False, enough: Callable[[torch.Tensor], bool] | None = None):
+                   *, record: bool = False, enough: Callable[[torch.Tensor], bool] | None = None,
+                   compile: bool | None = None):
     """First goal entry (s) of the extremal from the start state for each costate direction.
 
     Batched classical RK4 with ``step`` on the state–costate system, the costate renormalised
-    each step; the entry is the first node inside the goal, linearly interpolated in the goal
-    event (``inf`` where none enters within ``horizon``). With ``record=True`` (one direction)
-    it returns ``(entry, switch_times, torques)`` instead: the bang-bang arcs up to the entry,
-    each switch located by linear interpolation of the switching function.
+    each step (:func:`extremal_advance`); the entry is the first node inside the goal, linearly
+    interpolated in the goal event (``inf`` where none enters within ``horizon``). With
+    ``record=True`` it returns ``(entry, switching)`` instead: :class:`Switching` holds each
+    lane's switching function at every node, from which :meth:`Switching.arcs` gives a lane's
+    bang-bang arcs up to its entry.
 
     The scan stops when every direction has entered, or earlier once ``enough(entry)`` holds
     after a step (the entries so far, ``inf`` for the rest). Entries are found in the order of
     their times, so a question about the fastest entries (which basins, which direction of a
     fan is fastest) has its final answer as soon as ``enough`` says so: later entries are slower.
+
+    ``compile``: run :func:`extremal_advance` under ``torch.compile`` (one graph for every fan
+    size); ``None``: from :data:`COMPILE_LANE_STEPS` lane-steps on.
     """
     k = directions.shape[0]
-    if record and k != 1:
-        raise ValueError(f"record=True follows one direction, got {k}")
+    steps = int(math.ceil(horizon / step))
+    if compile is None:
+        compile = k * steps >= COMPILE_LANE_STEPS
+    advance = functools.partial(extremal_advance, system)
+    if compile:
+        advance = torch.compile(advance, dynamic=True)
     x = system.start_state(k, dtype=directions.dtype, device=directions.device)
     p = directions.clone()
     entry = torch.full((k,), math.inf, dtype=directions.dtype)
+    entered_at = torch.full((k,), -1, dtype=torch.int64)
     event = system.goal_event(x)
-    s_prev = hamiltonian_field(system, x, p)[2]
-    low, high = system.control_low.to(x), system.control_high.to(x)
-    switches, torques = [], [float(_bang(s_prev, low, high)[0, 0])]
-    for i in range(int(math.ceil(horizon / step))):
-        x, p = extremal_rk4_step(system, x, p, step)
-        p = p / p.norm(dim=-1, keepdim=True)
-        new_event = system.goal_event(x)
+    k1x, k1p, s = hamiltonian_field(system, x, p)
+    history = [s] if record else None
+    for i in range(steps):
+        x, p, k1x, k1p, s, new_event = advance(step, x, p, k1x, k1p)
         hit = (new_event <= 0) & torch.isinf(entry)
+        if record:
+            history.append(s)
         if bool(hit.any()):
             frac = (event / (event - new_event)).clamp(0, 1)  # linear in the event between the nodes
             entry = torch.where(hit, (i + frac) * step, entry)
+            entered_at = torch.where(hit, i, entered_at)
             if bool(torch.isfinite(entry).all()) or (enough is not None and enough(entry)):
                 break
         event = new_event
-        if record:
-            s_new = hamiltonian_field(system, x, p)[2]
-            if float(s_new[0, 0]) * float(s_prev[0, 0]) < 0:
-                frac = float(s_prev[0, 0] / (s_prev[0, 0] - s_new[0, 0]))
-                switches.append((i + frac) * step)
-                torques.append(float(_bang(s_new, low, high)[0, 0]))
-            s_prev = s_new
     if record:
-        return float(entry[0]), switches, torques
+        low, high = (float(b.reshape(-1)[0]) for b in (system.control_low, system.control_high))
+        return entry, Switching(torch.cat(history, -1), entered_at, step, low, high)
     return entry
 
 
@@ -203,13 +246,14 @@ def _neighbours(direction: torch.Tensor, spread: float, count: int) -> torch.Ten
 
 
 def time_optimal_by_extremals(system: ControlAffineSystem, *, directions: int = 20000, horizon: float = 30.0,
-                              step: float = 0.005, basins: int = 4, zoom: int = 64) -> ExtremalResult:
+                              step: float = 0.005, basins: int = 4, zoom: int = 64,
+                              compile: bool | None = None) -> ExtremalResult:
     """The global torque-bound-only minimum time from the start state (see the module docstring).
 
     A fan of ``directions`` costate directions is integrated with ``step``; around the
     ``basins`` fastest separate entries, two successively finer fans of ``zoom`` directions
     each, integrated with half the step, sharpen the direction; the fastest extremal's switch
-    times are recorded and replayed by ``solve_ivp``.
+    times (recorded in the finest fan) are replayed by ``solve_ivp``.
 
     Args:
         system: any control-affine system with one control input.
@@ -218,12 +262,16 @@ def time_optimal_by_extremals(system: ControlAffineSystem, *, directions: int = 
         step: RK4 step of the first fan (s).
         basins: how many of the fastest separate entries are sharpened.
         zoom: directions per basin in each finer fan.
+        compile: compile the scan's node (:func:`scan_extremals`; ``None``: for a large first fan,
+            and then for the finer fans too, which reuse its graph).
     """
     if system.control_dim != 1:
         raise ValueError(f"the extremal scan handles one control input, got {system.control_dim}")
     dirs, exhaustive = costate_directions(system.state_dim, directions)
+    if compile is None:
+        compile = len(dirs) * math.ceil(horizon / step) >= COMPILE_LANE_STEPS
     # (the scan ends once the fastest separate basins are known: the later entries change nothing)
-    entry = scan_extremals(system, dirs, horizon, step,
+    entry = scan_extremals(system, dirs, horizon, step, compile=compile,
                            enough=lambda e: len(_basins(e.numpy(), basins)) >= basins).numpy()
     finite = np.isfinite(entry)
     if not finite.any():
@@ -234,19 +282,29 @@ def time_optimal_by_extremals(system: ControlAffineSystem, *, directions: int = 
     # (a 1-D costate has only the two directions ±1: nothing to sharpen)
     n = system.state_dim
     half_width = 8 * (2 * math.pi / len(dirs) if n == 2 else len(dirs) ** (-1 / max(n - 1, 1)))
+    finest = None  # the finest fan, its switching function recorded
     for level in (1, 2) if n > 1 else ():
         fan = torch.cat([_neighbours(c, half_width, zoom) for c in centres])
-        t_fan = scan_extremals(system, fan, min(horizon, min(candidates) + 1.0), step / 2,
-                               enough=lambda e: bool(torch.isfinite(e.view(-1, zoom)).any(1).all()))
+        # the finest fan records the switching function: the fastest extremal's arcs come from it
+        scanned = scan_extremals(system, fan, min(horizon, min(candidates) + 1.0), step / 2, record=level == 2,
+                                 compile=compile, enough=lambda e: bool(torch.isfinite(e.view(-1, zoom)).any(1).all()))
+        t_fan, switching = scanned if level == 2 else (scanned, None)
         t_fan = t_fan.numpy().reshape(len(centres), zoom)
         picks = t_fan.argmin(1)
         centres = [fan[b * zoom + j] for b, j in enumerate(picks)]
         candidates = [float(t_fan[b, j]) for b, j in enumerate(picks)]
+        finest = (switching, [b * zoom + j for b, j in enumerate(picks)]) if level == 2 else None
         half_width = 8 * half_width / (zoom - 1)  # four spacings of the finer fan
     b = int(np.argmin(candidates))
     best_t, best_d = candidates[b], centres[b]
-    t, switches, torques = scan_extremals(system, best_d.unsqueeze(0), best_t + 1.0, step / 2, record=True)
+    if finest is None:  # no finer fan (a 1-D costate): the fastest direction alone, at the finer step
+        entry, switching = scan_extremals(system, best_d.unsqueeze(0), best_t + 1.0, step / 2, record=True)
+        best_t, lane = float(entry[0]), 0
+    else:
+        switching, lanes = finest
+        lane = lanes[b]
+    switches, torques = switching.arcs(lane)
     replayed = bang_bang_replay(system, switches, torques, best_t + 1.0)
-    return ExtremalResult(end_time=float(t), costate=best_d.tolist(), switch_times=switches, torques=torques,
+    return ExtremalResult(end_time=float(best_t), costate=best_d.tolist(), switch_times=switches, torques=torques,
                           replayed_time=replayed, directions=len(dirs), exhaustive=exhaustive,
                           entered=int(finite.sum()), candidates=sorted(candidates))
