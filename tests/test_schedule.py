@@ -56,3 +56,24 @@ def test_without_sharing_every_experiment_runs_alone():
     schedule = plan(configs, 2, share_lanes=False)
     assert all(len(g) == 1 for w in schedule for g in w)
     assert sorted(c.name for w in schedule for g in w for c in g) == sorted(c.name for c in configs)
+
+
+def test_work_done_alongside_makes_the_plan_with_less_work_in_all_win():
+    """The reference rows share the cores from the start: counted, the plan whose groups need
+    less work in all is chosen although its longest worker has more to do."""
+    from safe_rl.execution.schedule import start_order
+    from safe_rl.reproduction.reproduce import REFERENCE_ROWS_SHARE
+
+    _, configs = load_suite(ROOT / "configs" / "table1.yaml")
+    alone = plan(configs, 2)
+    beside = plan(configs, 2, alongside=REFERENCE_ROWS_SHARE)
+
+    def loads(schedule):
+        return [sum(group_cost(g) for g in w) for w in schedule]
+
+    assert sum(loads(beside)) < sum(loads(alone)) and max(loads(beside)) > max(loads(alone))
+    worker_of = {name: i for i, w in enumerate(_names(beside)) for g in w for name in g}
+    assert worker_of["sarsa1"] == worker_of["sarsa2"]  # the two longest share an env
+    # started so that no two groups compile the same step graph at once: CACLA before the second SARSA pair
+    order = [[c.name for c in g] for g in start_order([g for w in beside for g in w])]
+    assert order == [["sarsa1", "sarsa2"], ["cacla"], ["sarsa3", "sarsa4"]]

@@ -11,7 +11,7 @@ from typing import Callable
 from safe_rl.execution.engine import MemberResult, run_groups
 from safe_rl.execution.faults import NODE_WAIT_SECONDS
 from safe_rl.execution.ray_session import connect
-from safe_rl.execution.schedule import group_cost, plan
+from safe_rl.execution.schedule import plan, start_order
 from safe_rl.execution.storage import Storage
 from safe_rl.training.config import ExperimentConfig
 from safe_rl.training.lane_groups import group_name
@@ -55,12 +55,14 @@ def timing(r: MemberResult) -> dict:
 def train_planned(configs: list[ExperimentConfig], storage: Storage, *, workers: int | None, resume: bool,
                   device: str, progress: bool, address: str | None, share_lanes: bool = True,
                   on_result: Callable[[list[MemberResult]], None] | None = None,
-                  alongside: Callable[[], object] | None = None,
+                  alongside: Callable[[], object] | None = None, alongside_share: float = 0.0,
                   node_wait: float = NODE_WAIT_SECONDS) -> list[MemberResult]:
     """Group ``configs`` by :func:`~safe_rl.execution.schedule.plan` for ``workers`` cores
-    and train the groups as Ray tasks, longest first, each checkpointing in ``storage``."""
-    schedule = plan(configs, workers or len(configs), share_lanes=share_lanes)
-    groups = sorted((g for w in schedule for g in w), key=group_cost, reverse=True)
+    and train the groups as Ray tasks, in :func:`~safe_rl.execution.schedule.start_order` (longest
+    first, a step layout seen before behind the new ones), each checkpointing in ``storage``."""
+    schedule = plan(configs, workers or len(configs), share_lanes=share_lanes,
+                    alongside=alongside_share if alongside is not None and not address else 0.0)
+    groups = start_order([g for w in schedule for g in w])
     log.info("groups: %s", ", ".join(group_name(g) for g in groups))
     checkpoints = [experiment_paths(storage.local, group_name(g))[1] for g in groups]
     return run_groups(groups, checkpoints, resume=resume, device=device, progress=progress, address=address,
@@ -71,7 +73,8 @@ def train_planned(configs: list[ExperimentConfig], storage: Storage, *, workers:
 def run_suite(configs: list[ExperimentConfig], out: str | Path | Storage, *, resume: bool = False,
               workers: int | None = None, device: str = "cpu", progress: bool = True,
               share_lanes: bool = True, address: str | None = None,
-              alongside: Callable[[], object] | None = None, node_wait: float = NODE_WAIT_SECONDS) -> list[dict]:
+              alongside: Callable[[], object] | None = None, alongside_share: float = 0.0,
+              node_wait: float = NODE_WAIT_SECONDS) -> list[dict]:
     """Run every experiment as Ray tasks (one core each); write records; return timings.
 
     ``out`` is a folder or a storage URI (:class:`~safe_rl.execution.storage.Storage`).
@@ -81,7 +84,8 @@ def run_suite(configs: list[ExperimentConfig], out: str | Path | Storage, *, res
     alone), for the smallest predicted wall time on ``workers`` cores (default: this machine's,
     or the cluster's at ``address``); the groups go to Ray longest first.
     ``share_lanes=False`` runs every experiment in its own env. ``alongside`` is called
-    once in this process while the experiments train (see :func:`~safe_rl.execution.engine.run_groups`).
+    once in this process while the experiments train (see :func:`~safe_rl.execution.engine.run_groups`);
+    ``alongside_share`` is its cost as a fraction of the training's, which the schedule counts.
     """
     storage = Storage.of(out)
     if address is None:
@@ -92,7 +96,7 @@ def run_suite(configs: list[ExperimentConfig], out: str | Path | Storage, *, res
     results = train_planned(configs, storage, workers=workers, resume=resume, device=device, progress=progress,
                             address=address, share_lanes=share_lanes,
                             on_result=lambda rs: write_records(storage, rs), alongside=alongside,
-                            node_wait=node_wait)
+                            alongside_share=alongside_share, node_wait=node_wait)
     names = [c.name for c in configs]
     timings = sorted((timing(r) for r in results), key=lambda t: names.index(t["name"]))
     log.info("suite finished in %.1f s", time.perf_counter() - start)

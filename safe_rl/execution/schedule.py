@@ -20,8 +20,8 @@ from safe_rl.training.lane_groups import group_configs, lane_key
 
 #: the cost of one more lane in a step, relative to the step's fixed cost: the slope over the
 #: intercept of the compiled step's time against its lane count (one process, one thread), as
-#: ``python benchmarks/step_breakdown.py`` measures a step at two lane counts
-LANE_COST = 0.076
+#: ``python benchmarks/step_breakdown.py sarsa2 sarsa2+sarsa3`` measures a step at 20 and 40 lanes
+LANE_COST = 0.035
 
 
 def expected_steps(cfg: ExperimentConfig) -> float:
@@ -40,6 +40,38 @@ def group_cost(group: list[ExperimentConfig]) -> float:
     return cost
 
 
+def step_layout(group: list[ExperimentConfig]) -> tuple[str, tuple[int, ...]]:
+    """What a group's compiled training step is keyed on beyond the config: its lane key and the
+    runs of each block (groups with equal layouts compile the same graphs, so the second one to
+    compile finds them in the compile cache)."""
+    return lane_key(group[0]), tuple(c.runs for c in group)
+
+
+def start_order(groups: list[list[ExperimentConfig]]) -> list[list[ExperimentConfig]]:
+    """The order to start groups in: longest first (:func:`group_cost`), except that a group whose
+    :func:`step_layout` an earlier group already has waits behind every group with a layout of
+    its own. Groups started together then compile different graphs, and a later group with a
+    layout seen before loads its graphs from the compile cache instead of compiling them again
+    at the same time (with Table 1: SARSA 2 + SARSA 3, CACLA, then SARSA 1 + SARSA 4).
+
+    Examples:
+        >>> from safe_rl.training import ExperimentConfig
+        >>> a, b = (ExperimentConfig(name=n, algorithm="sarsa", seed=i, paper_end_time=t)
+        ...         for i, (n, t) in enumerate([("a", 60.0), ("b", 40.0)]))
+        >>> c = ExperimentConfig(name="c", algorithm="cacla", paper_end_time=20.0)
+        >>> [[m.name for m in g] for g in start_order([[a], [b], [c]])]
+        [['a'], ['c'], ['b']]
+    """
+    remaining = sorted(groups, key=group_cost, reverse=True)
+    order, seen = [], set()
+    while remaining:
+        pick = next((g for g in remaining if step_layout(g) not in seen), remaining[0])
+        remaining.remove(pick)
+        order.append(pick)
+        seen.add(step_layout(pick))
+    return order
+
+
 def _partitions(items: list) -> Iterator[list[list]]:
     if not items:
         yield []
@@ -52,12 +84,18 @@ def _partitions(items: list) -> Iterator[list[list]]:
 
 
 def plan(configs: list[ExperimentConfig], workers: int, *, share_lanes: bool = True,
-         max_exhaustive: int = 8) -> list[list[list[ExperimentConfig]]]:
+         max_exhaustive: int = 8, alongside: float = 0.0) -> list[list[list[ExperimentConfig]]]:
     """Per worker, the groups it runs one after the other (each group one env).
 
     Exhaustive up to ``max_exhaustive`` experiments; beyond (a sweep), the experiments that can
     share an env form one group each (``share_lanes=False``: every experiment alone), and the
     groups are assigned longest first to the least-loaded worker.
+
+    ``alongside`` is work done beside the groups on the same cores (the reproduction's reference
+    rows, which the engine runs from the start), as a fraction of the groups' whole cost. The
+    predicted makespan is then the larger of the longest worker's load and the whole work,
+    groups and ``alongside``, over the workers: a plan that needs less work in all may finish
+    first although one of its workers has more to do.
 
     Examples:
         >>> from safe_rl.training import ExperimentConfig
@@ -86,7 +124,8 @@ def plan(configs: list[ExperimentConfig], workers: int, *, share_lanes: bool = T
             loads = [0.0] * workers
             for w, cost in zip(assignment, costs):
                 loads[w] += cost
-            makespan = (max(loads), sum(loads))  # then the least total work
+            total = sum(loads)
+            makespan = (max(max(loads), total * (1 + alongside) / workers), total)  # then the least work
             if makespan < best_cost:
                 best_cost = makespan
                 best = [[g for g, a in zip(partition, assignment) if a == w] for w in range(workers)]

@@ -17,6 +17,11 @@ from safe_rl.training.config import load_suite
 
 log = logging.getLogger(__name__)
 
+#: what the reference rows cost beside Table 1's training, as a fraction of it: the
+#: ``reference_rows_seconds`` of ``timings.json`` over the sum of its groups' seconds, from
+#: ``bash scripts/main.sh`` with empty caches (the schedule counts this work, which shares the cores)
+REFERENCE_ROWS_SHARE = 0.16
+
 
 def reproduce(suite_path: str | Path, out_dir: str | Path | Storage, *, quick: bool = False, resume: bool = False,
               workers: int | None = None, progress: bool = True, device: str = "cpu",
@@ -51,7 +56,8 @@ def reproduce(suite_path: str | Path, out_dir: str | Path | Storage, *, quick: b
 
     # computed while the experiments train (or after the suite, if there was nothing to train)
     timings = run_suite(configs, storage, resume=resume, workers=workers, progress=progress, device=device,
-                        address=address, alongside=reference_rows, node_wait=node_wait)
+                        address=address, alongside=reference_rows, alongside_share=REFERENCE_ROWS_SHARE,
+                        node_wait=node_wait)
     train_seconds = time.perf_counter() - start
     if not reference:
         reference_rows()
