@@ -24,11 +24,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "examples"))
 import custom_system  # noqa: E402  (registers "spring_mass")
 
 
-def rate(cfg: ExperimentConfig) -> tuple[float, float]:
-    """``(lane-steps/s, first-call seconds)``."""
+def rate(cfg: ExperimentConfig) -> tuple[float, float, float]:
+    """``(lane-steps/s, first-call seconds, busy share)``: the busy share is the lane-steps over
+    the batched steps times the lanes (a lane that has finished its trials waits for the others)."""
     first = train(cfg, progress=False, max_env_steps=20).seconds
     result = train(cfg, progress=False)
-    return result.lane_steps / result.seconds, first
+    return result.lane_steps / result.seconds, first, result.lane_steps / (result.env_steps * cfg.runs)
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -41,11 +42,14 @@ def main(argv: list[str] | None = None) -> None:
     pendulum = ExperimentConfig(name="pendulum", algorithm="cacla", runs=args.runs, trials=max(10, args.trials // 3),
                                 seed=0, checkpoint_every=10**9, compile=True,
                                 integrator=IntegratorConfig(method="dopri5", rtol=1e-6, atol=1e-9, native=True))
-    spring_rate, spring_first = rate(spring)
-    pendulum_rate, pendulum_first = rate(pendulum)
-    print(f"spring_mass (torch only), {args.runs} lanes: {spring_rate:9.0f} lane-steps/s (first call {spring_first:.1f} s)")
-    print(f"pendulum (native),        {args.runs} lanes: {pendulum_rate:9.0f} lane-steps/s (first call {pendulum_first:.1f} s)")
-    print(f"ratio: {spring_rate / pendulum_rate:.2f}x the native pendulum (one thread)")
+    spring_rate, spring_first, spring_busy = rate(spring)
+    pendulum_rate, pendulum_first, pendulum_busy = rate(pendulum)
+    print(f"spring_mass (torch only), {args.runs} lanes: {spring_rate:9.0f} lane-steps/s (first call {spring_first:.1f} s; "
+          f"lanes busy {spring_busy:.0%} of the batched steps)")
+    print(f"pendulum (native),        {args.runs} lanes: {pendulum_rate:9.0f} lane-steps/s (first call {pendulum_first:.1f} s; "
+          f"lanes busy {pendulum_busy:.0%} of the batched steps)")
+    print(f"ratio: {spring_rate / pendulum_rate:.2f}x the native pendulum's lane-steps/s, "
+          f"{(spring_rate / spring_busy) / (pendulum_rate / pendulum_busy):.2f}x its batched steps/s (one thread)")
 
 
 if __name__ == "__main__":

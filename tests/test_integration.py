@@ -178,3 +178,36 @@ def test_rk4_columns_and_branch_free_refinement_equal_the_plain_path():
                        event_columns=p.goal_event_columns)
     r = integ(x, w)
     assert torch.allclose(r.x, plain.x, atol=1e-14, rtol=0) and torch.equal(r.hit, plain.hit)
+
+
+@pytest.mark.long
+def test_the_compiled_torch_dopri5_interval_is_the_eager_one():
+    """A system without a C closed loop runs the torch Dormand–Prince compiled (its step attempts
+    as graphs, the goal entry a branch of them): the same intervals as the eager definition, to
+    rounding, with lanes that enter the goal, lanes that do not and a lane that cannot start."""
+    from safe_rl.integration.integrator import IntegratorConfig
+    from safe_rl.systems import Pendulum
+
+    p = Pendulum()
+    gen = torch.Generator().manual_seed(3)
+    n = 48
+    theta = (torch.rand(n, generator=gen, dtype=torch.float64) * 2 - 1) * math.pi
+    theta_dot = (torch.rand(n, generator=gen, dtype=torch.float64) * 2 - 1) * 3.0
+    x = torch.stack((theta, theta_dot), -1)
+    x[: n // 3, 0] = 0.05 * (torch.rand(n // 3, generator=gen, dtype=torch.float64) - 0.5)  # near the top
+    x[: n // 3, 1] = 0.0
+    x[-1] = float("nan")
+    w = p.param_low + (p.param_high - p.param_low) * torch.rand(n, 1, generator=gen, dtype=torch.float64)
+
+    def integrator(compile: bool) -> Integrator:
+        return Integrator(p.closed_loop_prepared, p.goal_event, 0.25, IntegratorConfig(method="dopri5", compile=compile),
+                          prepare=p.prepare_param, lyapunov=p.lyapunov)
+
+    eager, compiled = integrator(False), integrator(True)
+    for _ in range(2):  # the second call runs the graphs compiled by the first
+        a, b = eager(x, w), compiled(x, w)
+        assert compiled.backend == "compiled-dopri5"
+        assert torch.equal(a.hit, b.hit) and bool(a.hit.any()) and not bool(a.hit[:-1].all())
+        torch.testing.assert_close(b.x, a.x, rtol=1e-10, atol=1e-12, equal_nan=True)
+        torch.testing.assert_close(b.hit_time, a.hit_time, rtol=0, atol=1e-10)
+        assert bool(torch.isnan(b.x[-1]).all()) and abs(a.attempts - b.attempts) <= 1

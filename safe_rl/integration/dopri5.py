@@ -7,12 +7,14 @@ crossing located on the step's Hermite interpolant (``events.first_crossing``).
 
 from __future__ import annotations
 
-from typing import Callable
+import functools
+from typing import Callable, NamedTuple
 
 import torch
 
 from safe_rl.integration.clf import descent_allowance
 from safe_rl.integration.events import IntervalResult, detect_entry, first_crossing
+from safe_rl.integration.masks import any_lane
 
 Rhs = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 
@@ -76,32 +78,25 @@ def dopri5_attempt(rhs: Rhs, event: Callable | None, rtol: float, atol: float, x
     return x_new, k7, error_norm, detect_entry(event, x, k1, x_new, k7, h, g0)
 
 
-def integrate_dopri5(rhs: Rhs, x0: torch.Tensor, w: torch.Tensor, duration: float, *,
-                     event: Callable | None = None, rtol: float = 1e-6, atol: float = 1e-9,
-                     max_attempts: int = MAX_ATTEMPTS, attempt_fn: Callable | None = None,
-                     lyapunov: Callable | None = None, slack: float = 0.0) -> IntervalResult:
-    """Integrate every lane of ``x0`` (``(N, n)``) over ``[0, duration]`` with ``w`` held.
+class Dopri5Lanes(NamedTuple):
+    """What every lane of :func:`integrate_dopri5` carries from one step attempt to the next (lanes first)."""
 
-    Args:
-        rhs: batched vector field ``(x, w) -> ẋ``; it may switch discontinuously (the step
-            controller then shrinks the step around the switch).
-        x0: initial states; ``w``: the held controller parameters, ``(N, p)``.
-        duration: interval length in seconds.
-        event: optional goal event ``(N, n) -> (N,)``, ``≤ 0`` inside the goal.
-        rtol, atol: error tolerances (MATLAB's ode45 defaults are 1e-3 and 1e-6).
-        max_attempts: step attempts a lane may spend on the interval. A lane that cannot proceed
-            ends NaN (the audit fails closed on it), lane by lane, never as a batch-wide error: one
-            whose state or derivative is not finite at once; one whose next step would be no
-            larger than :data:`MIN_STEP` (the error cannot be met); one that falls behind pace
-            (:func:`behind_pace`: it crawls, as a state far outside every certified set does) or
-            spends ``max_attempts``. The interval's cost is bounded whatever the state.
-        attempt_fn: optional compiled ``functools.partial(dopri5_attempt, rhs, event, rtol, atol)``.
-        lyapunov: ``L(x) -> (N,)`` of a closed loop that descends by construction: a step is then
-            accepted only if its end state (or goal entry) lies within
-            :func:`~safe_rl.integration.clf.descent_allowance` of the lane's ``L`` at the interval's
-            start with this ``slack``; otherwise it is rejected and shrunk (by :data:`CLF_SHRINK` at
-            least). A lane whose ``L`` at the start is not finite ends NaN at once.
-    """
+    x: torch.Tensor  # (N, n) state reached
+    k1: torch.Tensor  # (N, n) the vector field there (the next attempt's first stage)
+    t: torch.Tensor  # (N, 1) time reached
+    h: torch.Tensor  # (N, 1) the next step size to try
+    g0: torch.Tensor | None  # (N, 1) the goal event at x (None without an event)
+    l_start: torch.Tensor | None  # (N, 1) L at the interval's start (None without CLF-aware acceptance)
+    active: torch.Tensor  # (N, 1) still integrating
+    hit: torch.Tensor  # (N, 1) entered the goal
+    x_hit: torch.Tensor  # (N, n) where it entered
+    t_hit: torch.Tensor  # (N, 1) when (duration where it did not)
+    spent: torch.Tensor  # (N, 1) int64 attempts spent
+
+
+def dopri5_start(rhs: Rhs, x0: torch.Tensor, w: torch.Tensor, duration: float, event: Callable | None,
+                 lyapunov: Callable | None) -> Dopri5Lanes:
+    """Every lane of ``x0`` at the interval's start, ready for its first attempt."""
     t = torch.zeros(x0.shape[0], 1, dtype=x0.dtype, device=x0.device)
     h = torch.full_like(t, duration / 4)
     x = x0
@@ -117,49 +112,124 @@ def integrate_dopri5(rhs: Rhs, x0: torch.Tensor, w: torch.Tensor, duration: floa
     active = finite.clone()
     x = torch.where(finite, x, torch.full_like(x, float("nan")))
     hit = torch.zeros_like(active)
-    x_hit, t_hit = x, torch.full_like(t, duration)
-    fn = attempt_fn or (lambda *a: dopri5_attempt(rhs, event, rtol, atol, *a))
-    attempts = 0
-    spent = torch.zeros_like(t, dtype=torch.int64)
-    while bool(active.any()):
-        attempts += 1
-        spent = spent + active.to(torch.int64)
-        h_try = torch.minimum(h, duration - t).clamp_min(MIN_STEP)
-        x_new, k7, err, inside = fn(x, k1, w, h_try, g0)
-        accept = active & (err <= 1.0)
-        enter = accept & inside
-        x_end, t_end = x_new, t + h_try  # where an accepted step leaves the lane
-        if bool(enter.any()):  # locate the entry only in the rare steps that enter the goal
-            _, s_hit, x_at = first_crossing(event, x, k1, x_new, k7, h_try, g0)
-            x_end = torch.where(enter, x_at, x_new)
-            t_end = torch.where(enter, t + s_hit * h_try, t_end)
-        clf_reject = None
-        if lyapunov is not None:  # L must stay within its allowance, or the step is rejected
-            within = lyapunov(x_end).unsqueeze(-1) <= descent_allowance(l_start, slack, t_end, duration)
-            clf_reject = accept & ~within
-            accept = accept & within
-        new = accept & inside
-        if bool(new.any()):
-            x_hit = torch.where(new, x_end, x_hit)
-            t_hit = torch.where(new, t_end, t_hit)
-            hit = hit | new
-        x = torch.where(accept, x_new, x)
-        k1 = torch.where(accept, k7, k1)
-        t = torch.where(accept, t + h_try, t)
-        if event is not None:
-            g0 = torch.where(accept, event(x_new).unsqueeze(-1), g0)
-        # a non-finite error shrinks the step the most (it is a rejection like any other)
-        err = torch.where(torch.isnan(err), torch.full_like(err, float("inf")), err)
-        factor = (SAFETY * err.clamp_min(1e-10).pow(-0.2)).clamp(MIN_FACTOR, MAX_FACTOR)
-        if clf_reject is not None:
-            factor = torch.where(clf_reject, factor.clamp_max(CLF_SHRINK), factor)
-        h = torch.where(active, h_try * factor, h)
-        active = active & ~hit & (t < duration * (1 - 1e-12))
-        # cannot proceed: the controller asks for a step no larger than the smallest one, or the
-        # lane falls behind pace (which includes having spent its attempts)
-        stuck = active & ((h <= MIN_STEP) | behind_pace(t, spent, duration, max_attempts))
-        if bool(stuck.any()):  # lanes that cannot proceed end NaN; the others go on
-            x = torch.where(stuck, torch.full_like(x, float("nan")), x)
-            active = active & ~stuck
-    x = torch.where(hit, x_hit, x)
-    return IntervalResult(x=x, hit=hit.squeeze(-1), hit_time=t_hit.squeeze(-1), attempts=attempts)
+    # (x_hit a copy of x, not x itself: a compiled attempt would be compiled again for the alias)
+    return Dopri5Lanes(x, k1, t, h, g0, l_start, active, hit, x.clone(), torch.full_like(t, duration),
+                       torch.zeros_like(t, dtype=torch.int64))
+
+
+def dopri5_advance(rhs: Rhs, event: Callable | None, rtol: float, atol: float, duration: float, max_attempts: int,
+                   lyapunov: Callable | None, slack: float, w: torch.Tensor, lanes: Dopri5Lanes) -> Dopri5Lanes:
+    """One step attempt of every active lane (:func:`dopri5_attempt`), accepted or rejected by the
+    error and (with ``lyapunov``) the CLF allowance, and the step size controlled. A lane that is
+    not active is left exactly as it is, so attempts past a lane's end change nothing (several of
+    them can run in one compiled call). The rare branches (a goal entry to locate, lanes that
+    cannot proceed) run only where a lane needs them, and unconditionally under ``torch.compile``
+    (they change only the lanes their masks select)."""
+    x, k1, t, h, g0, l_start, active, hit, x_hit, t_hit, spent = lanes
+    spent = spent + active.to(torch.int64)
+    h_try = torch.minimum(h, duration - t).clamp_min(MIN_STEP)
+    x_new, k7, err, inside = dopri5_attempt(rhs, event, rtol, atol, x, k1, w, h_try, g0)
+    accept = active & (err <= 1.0)
+    enter = accept & inside
+    # where an accepted step leaves the lane; the entry is located only in the rare attempts that
+    # enter the goal (under torch.compile as a branch of the graph: it is most of an attempt's work)
+    operands = (enter, x, k1, x_new, k7, h_try, t) + ((g0,) if g0 is not None else ())
+    if torch.compiler.is_compiling():
+        x_end, t_end = torch.cond(enter.any(), functools.partial(_enter_goal, event),
+                                  functools.partial(_stay_outside, event), operands)
+    elif bool(enter.any()):
+        x_end, t_end = _enter_goal(event, *operands)
+    else:
+        x_end, t_end = x_new, t + h_try
+    clf_reject = None
+    if lyapunov is not None:  # L must stay within its allowance, or the step is rejected
+        within = lyapunov(x_end).unsqueeze(-1) <= descent_allowance(l_start, slack, t_end, duration)
+        clf_reject = accept & ~within
+        accept = accept & within
+    new = accept & inside
+    if any_lane(new):
+        x_hit = torch.where(new, x_end, x_hit)
+        t_hit = torch.where(new, t_end, t_hit)
+        hit = hit | new
+    x = torch.where(accept, x_new, x)
+    k1 = torch.where(accept, k7, k1)
+    t = torch.where(accept, t + h_try, t)
+    if event is not None:
+        g0 = torch.where(accept, event(x_new).unsqueeze(-1), g0)
+    # a non-finite error shrinks the step the most (it is a rejection like any other)
+    err = torch.where(torch.isnan(err), torch.full_like(err, float("inf")), err)
+    factor = (SAFETY * err.clamp_min(1e-10).pow(-0.2)).clamp(MIN_FACTOR, MAX_FACTOR)
+    if clf_reject is not None:
+        factor = torch.where(clf_reject, factor.clamp_max(CLF_SHRINK), factor)
+    h = torch.where(active, h_try * factor, h)
+    active = active & ~hit & (t < duration * (1 - 1e-12))
+    # cannot proceed: the controller asks for a step no larger than the smallest one, or the
+    # lane falls behind pace (which includes having spent its attempts)
+    stuck = active & ((h <= MIN_STEP) | behind_pace(t, spent, duration, max_attempts))
+    if any_lane(stuck):  # lanes that cannot proceed end NaN; the others go on
+        x = torch.where(stuck, torch.full_like(x, float("nan")), x)
+        active = active & ~stuck
+    return Dopri5Lanes(x, k1, t, h, g0, l_start, active, hit, x_hit, t_hit, spent)
+
+
+def _enter_goal(event, enter, x, k1, x_new, k7, h, t, g0=None):
+    """Where each lane's accepted attempt ends: at the located goal entry where it ``enter``s."""
+    _, s_hit, x_at = first_crossing(event, x, k1, x_new, k7, h, g0)
+    return torch.where(enter, x_at, x_new), torch.where(enter, t + s_hit * h, t + h)
+
+
+def _stay_outside(event, enter, x, k1, x_new, k7, h, t, g0=None):
+    """Where each lane's accepted attempt ends when none enters the goal: its end."""
+    return x_new.clone(), t + h
+
+
+def dopri5_advances(count: int, *args) -> Dopri5Lanes:
+    """``count`` successive :func:`dopri5_advance` calls (``args``: its arguments): what one
+    compiled call of the torch interval runs, so that its lanes are tested for the end once per
+    ``count`` attempts."""
+    *settings, w, lanes = args
+    for _ in range(count):
+        lanes = dopri5_advance(*settings, w, lanes)
+    return lanes
+
+
+def integrate_dopri5(rhs: Rhs, x0: torch.Tensor, w: torch.Tensor, duration: float, *,
+                     event: Callable | None = None, rtol: float = 1e-6, atol: float = 1e-9,
+                     max_attempts: int = MAX_ATTEMPTS, advance_fn: Callable | None = None,
+                     start_fn: Callable | None = None, lyapunov: Callable | None = None,
+                     slack: float = 0.0) -> IntervalResult:
+    """Integrate every lane of ``x0`` (``(N, n)``) over ``[0, duration]`` with ``w`` held.
+
+    Args:
+        rhs: batched vector field ``(x, w) -> ẋ``; it may switch discontinuously (the step
+            controller then shrinks the step around the switch).
+        x0: initial states; ``w``: the held controller parameters, ``(N, p)``.
+        duration: interval length in seconds.
+        event: optional goal event ``(N, n) -> (N,)``, ``≤ 0`` inside the goal.
+        rtol, atol: error tolerances (MATLAB's ode45 defaults are 1e-3 and 1e-6).
+        max_attempts: step attempts a lane may spend on the interval. A lane that cannot proceed
+            ends NaN (the audit fails closed on it), lane by lane, never as a batch-wide error: one
+            whose state or derivative is not finite at once; one whose next step would be no
+            larger than :data:`MIN_STEP` (the error cannot be met); one that falls behind pace
+            (:func:`behind_pace`: it crawls, as a state far outside every certified set does) or
+            spends ``max_attempts``. The interval's cost is bounded whatever the state.
+        advance_fn: optional compiled ``functools.partial(dopri5_advances, count, rhs, event, rtol,
+            atol, duration, max_attempts, lyapunov, slack)``, called as ``advance_fn(w, lanes)``
+            until no lane is active.
+        start_fn: optional compiled ``functools.partial(dopri5_start, rhs, duration=duration,
+            event=event, lyapunov=lyapunov)``, called as ``start_fn(x0, w)``.
+        lyapunov: ``L(x) -> (N,)`` of a closed loop that descends by construction: a step is then
+            accepted only if its end state (or goal entry) lies within
+            :func:`~safe_rl.integration.clf.descent_allowance` of the lane's ``L`` at the interval's
+            start with this ``slack``; otherwise it is rejected and shrunk (by :data:`CLF_SHRINK` at
+            least). A lane whose ``L`` at the start is not finite ends NaN at once.
+    """
+    lanes = (start_fn(x0, w) if start_fn is not None
+             else dopri5_start(rhs, x0, w, duration=duration, event=event, lyapunov=lyapunov))
+    advance = advance_fn or functools.partial(dopri5_advances, 1, rhs, event, rtol, atol, duration, max_attempts,
+                                              lyapunov, slack)
+    while bool(lanes.active.any()):
+        lanes = advance(w, lanes)
+    x = torch.where(lanes.hit, lanes.x_hit, lanes.x)
+    attempts = int(lanes.spent.max()) if lanes.spent.numel() else 0  # the batched loop's attempts
+    return IntervalResult(x=x, hit=lanes.hit.squeeze(-1), hit_time=lanes.t_hit.squeeze(-1), attempts=attempts)

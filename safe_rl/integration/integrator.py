@@ -10,7 +10,7 @@ from typing import Callable, Literal
 import torch
 
 from safe_rl.integration.clf import DEFAULT_SLACK
-from safe_rl.integration.dopri5 import dopri5_attempt, integrate_dopri5
+from safe_rl.integration.dopri5 import MAX_ATTEMPTS, dopri5_advances, dopri5_start, integrate_dopri5
 from safe_rl.integration.events import IntervalResult
 from safe_rl.integration.native import NativeDopri5, NativeRK4, NativeSystem, NativeUnavailable
 from safe_rl.integration.rk4 import (as_columns, check_substeps, event_as_columns, integrate_rk4, rk4_chunk,
@@ -23,8 +23,14 @@ Method = Literal["dopri5", "rk4"]
 #: inductor splits a graph into kernels of at most 64 nodes by default, which cuts an RK4 chunk
 #: into several kernels with a buffer allocated per call for each value between them; a larger
 #: limit fuses a chunk into a couple of kernels with few buffers, faster per call and the same
-#: numbers bitwise (pointwise fusion does not reorder arithmetic)
-COMPILE_OPTIONS = {"max_fusion_size": 4096}
+#: numbers bitwise (pointwise fusion does not reorder arithmetic); the fixed shapes are not
+#: re-asserted on every call. (The compiles keep dynamo's default ``dynamic=None``: a first compile
+#: has static shapes either way, and ``dynamic=False`` re-applies a config patch on every call.)
+COMPILE_OPTIONS = {"max_fusion_size": 4096, "size_asserts": False}
+
+#: step attempts of the torch Dormand–Prince in one compiled call: its lanes are tested for the
+#: interval's end once per call (an attempt on a lane that has ended changes nothing)
+ADVANCES_PER_CALL = 1
 
 
 #: the tolerances dopri5 accepts: up to MATLAB ode45's default rtol (1e-3), down to a few ulps
@@ -116,6 +122,7 @@ class Integrator:
         self.slack = None if lyapunov is None else float(DEFAULT_SLACK if c.lyapunov_slack is None
                                                           else c.lyapunov_slack)
         self._refine = None
+        self._start = None
         if c.method == "rk4":  # rk4 runs on state columns (see safe_rl.integration.rk4)
             self.rhs = rhs_columns or as_columns(rhs)
             self.event = event_columns or (event_as_columns(event) if event is not None else None)
@@ -123,10 +130,14 @@ class Integrator:
             step = functools.partial(rk4_chunk, self.rhs, self.event, h, c.chunk)
             if c.compile and self.event is not None:
                 refine = functools.partial(rk4_refine, self.event, h, self.duration)
-                self._refine = torch.compile(refine, dynamic=False)
+                self._refine = torch.compile(refine)
         else:
-            step = functools.partial(dopri5_attempt, rhs, event, c.rtol, c.atol)
-        self._step = torch.compile(step, dynamic=False, options=COMPILE_OPTIONS) if c.compile else step
+            step = functools.partial(dopri5_advances, ADVANCES_PER_CALL, rhs, event, c.rtol, c.atol, self.duration,
+                                     MAX_ATTEMPTS, lyapunov, self.slack or 0.0)
+            if c.compile:  # (the interval's first stage and checks: one more small graph)
+                self._start = torch.compile(functools.partial(dopri5_start, rhs, duration=self.duration, event=event,
+                                                              lyapunov=lyapunov), options=COMPILE_OPTIONS)
+        self._step = torch.compile(step, options=COMPILE_OPTIONS) if c.compile else step
         self.native, fallback = self._native_kernel(native, device, dtype)
         #: what runs, decided once here: ``native-rk4``, ``native-dopri5``, ``compiled-rk4``,
         #: ``eager-rk4``, ``compiled-dopri5`` or ``eager-dopri5``
@@ -180,4 +191,5 @@ class Integrator:
                                  chunk=c.chunk, chunk_fn=self._step, refine_fn=self._refine, columns=True,
                                  lyapunov=self.lyapunov, slack=self.slack or 0.0)
         return integrate_dopri5(self.rhs, x, w, self.duration, event=self.event, rtol=c.rtol,
-                                atol=c.atol, attempt_fn=self._step, lyapunov=self.lyapunov, slack=self.slack or 0.0)
+                                atol=c.atol, advance_fn=self._step if c.compile else None, start_fn=self._start,
+                                lyapunov=self.lyapunov, slack=self.slack or 0.0)

@@ -27,6 +27,7 @@ from typing import NamedTuple
 import torch
 
 from safe_rl.envs.tensor_step import ConstrainedStep
+from safe_rl.integration.masks import any_lane
 from safe_rl.training.agents import Agent
 from safe_rl.training.lane_groups import lane_key
 from safe_rl.transforms.lyapunov_constraint import uncovered_step
@@ -83,26 +84,24 @@ def _compiled_step(key: str, fullgraph: bool):
 
     Dynamo keys its cache on the code object; each ``key`` gets a private copy of the code, so
     a graph is reused only by steps with the same key: everything the step reads that is not a
-    tensor is in it (every config value but the seed, the name and the lane count; the env's
-    system, its parameters, interval, step limit, integrator and audit tolerance; the lanes of
-    each block, which the random numbers are laid out by). Tensors —
-    states, weights, the per-lane value table — are inputs of the graph, and only their shapes,
-    dtypes and strides are guarded (checking every config constant on every call costs more
-    than a 20-lane step's arithmetic); a new lane count compiles once more under the same key.
+    tensor is in it (every config value but the seed and the name; the env's system, its
+    parameters, interval, step limit, integrator and audit tolerance; the lanes of each block,
+    which the random numbers are laid out by, and so the lane count). Tensors — states,
+    weights, the per-lane value table — are inputs of the graph, and only their shapes, dtypes
+    and strides are guarded (checking every config constant on every call costs more than a
+    20-lane step's arithmetic).
+
+    Every key compiles one graph with static shapes, the default of a first compile; with the
+    lane count in the key no shape changes under a key, so the step does not need
+    ``dynamic=False``, which re-applies a config patch on every call (measurably dearer per step).
     """
     if key not in _COMPILED:
         fn = TrainingStep._step
         private = types.FunctionType(fn.__code__.replace(), fn.__globals__, fn.__name__, fn.__defaults__,
                                      fn.__closure__)
-        _COMPILED[key] = torch.compile(private, dynamic=False, fullgraph=fullgraph, recompile_limit=64,
+        _COMPILED[key] = torch.compile(private, fullgraph=fullgraph, recompile_limit=64,
                                        options={"guard_filter_fn": _TENSOR_GUARDS, **COMPILE_OPTIONS})
     return _COMPILED[key]
-
-
-def any_lane(mask: torch.Tensor) -> bool:
-    """Whether any lane is set; always ``True`` while compiling (the branch is then traced
-    unconditionally, which changes no lane: the guarded code is a ``where`` on ``mask``)."""
-    return torch.compiler.is_compiling() or bool(mask.any())
 
 
 class TrainingStep:
@@ -151,7 +150,7 @@ class TrainingStep:
                         self.transition.constraint.certified_floor,
                         dataclasses.asdict(integrator.config),
                         integrator.backend, getattr(integrator.native, "handle", None), str(self.device),
-                        self.trials, tuple(agent.block_sizes)))
+                        self.trials, tuple(agent.block_sizes), base.batch_size[0]))
             self._fn = functools.partial(_compiled_step(key, fullgraph=whole), self)
             log.info("training step: compiled, %s (%s interval)", "one graph" if whole else
                      "two graphs around the interval", integrator.backend)
