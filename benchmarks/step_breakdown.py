@@ -1,7 +1,7 @@
 """Where a training step's time goes: timers around each layer of the real loop, one thread.
 
-Runs the shipped config(s) (a lane group if several are named: ``sarsa2+sarsa3`` as in
-``safe-rl reproduce``) through ``safe_rl.training``'s own loop (``_Run.step``) and times, per
+Runs the shipped config(s) (a lane group if several are named, ``sarsa2+sarsa3``: two blocks of
+20 lanes, as ``safe-rl reproduce`` trains SARSA pairs) through ``safe_rl.training``'s own loop (``_Run.step``) and times, per
 batched step, the native interval (Dormand–Prince or RK4 as the config says, inside the compiled
 graph, as the custom operator calls it), the rest of the compiled graph (its kernels and buffers), entering and leaving the graph
 (dynamo, the AOT wrappers), the eager work around it (the step's random numbers, the one device

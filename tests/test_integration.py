@@ -199,8 +199,8 @@ def test_the_compiled_torch_dopri5_interval_is_the_eager_one():
     x[-1] = float("nan")
     w = p.param_low + (p.param_high - p.param_low) * torch.rand(n, 1, generator=gen, dtype=torch.float64)
 
-    def integrator(compile: bool) -> Integrator:
-        return Integrator(p.closed_loop_prepared, p.goal_event, 0.25, IntegratorConfig(method="dopri5", compile=compile),
+    def integrator(compile: bool, event=p.goal_event) -> Integrator:
+        return Integrator(p.closed_loop_prepared, event, 0.25, IntegratorConfig(method="dopri5", compile=compile),
                           prepare=p.prepare_param, lyapunov=p.lyapunov)
 
     eager, compiled = integrator(False), integrator(True)
@@ -211,3 +211,7 @@ def test_the_compiled_torch_dopri5_interval_is_the_eager_one():
         torch.testing.assert_close(b.x, a.x, rtol=1e-10, atol=1e-12, equal_nan=True)
         torch.testing.assert_close(b.hit_time, a.hit_time, rtol=0, atol=1e-10)
         assert bool(torch.isnan(b.x[-1]).all()) and abs(a.attempts - b.attempts) <= 1
+    # without a goal event (no attempt enters one): the same, and no lane is hit
+    a, b = integrator(False, event=None)(x, w), integrator(True, event=None)(x, w)
+    assert not bool(a.hit.any()) and not bool(b.hit.any())
+    torch.testing.assert_close(b.x, a.x, rtol=1e-10, atol=1e-12, equal_nan=True)

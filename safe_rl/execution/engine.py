@@ -200,7 +200,7 @@ def run_groups(groups: Sequence[Sequence[ExperimentConfig]], checkpoints: Sequen
                cpus: int | None = None, on_result: Callable[[list[MemberResult]], None] | None = None,
                alongside: Callable[[], object] | None = None, retries: int = RETRIES,
                node_wait: float = NODE_WAIT_SECONDS, storage: Storage | None = None) -> list[MemberResult]:
-    """Train every group as a Ray task (in the order given: put the longest first).
+    """Train every group as a Ray task, in the order given (:func:`~safe_rl.execution.schedule.start_order`).
 
     ``checkpoints[i]`` is group ``i``'s checkpoint file. ``on_result`` is called in this
     process with each group's results as soon as the group finishes (e.g. to write its records:

@@ -82,7 +82,8 @@ def run_suite(configs: list[ExperimentConfig], out: str | Path | Storage, *, res
     The schedule (:func:`safe_rl.execution.schedule.plan`) chooses which experiments train
     as blocks of lanes of one env (:func:`~safe_rl.training.train_lanes`: the same records as
     alone), for the smallest predicted wall time on ``workers`` cores (default: this machine's,
-    or the cluster's at ``address``); the groups go to Ray longest first.
+    or the cluster's at ``address``); the groups go to Ray in
+    :func:`~safe_rl.execution.schedule.start_order`.
     ``share_lanes=False`` runs every experiment in its own env. ``alongside`` is called
     once in this process while the experiments train (see :func:`~safe_rl.execution.engine.run_groups`);
     ``alongside_share`` is its cost as a fraction of the training's, which the schedule counts.

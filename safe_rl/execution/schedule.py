@@ -52,7 +52,7 @@ def start_order(groups: list[list[ExperimentConfig]]) -> list[list[ExperimentCon
     :func:`step_layout` an earlier group already has waits behind every group with a layout of
     its own. Groups started together then compile different graphs, and a later group with a
     layout seen before loads its graphs from the compile cache instead of compiling them again
-    at the same time (with Table 1: SARSA 2 + SARSA 3, CACLA, then SARSA 1 + SARSA 4).
+    at the same time (with Table 1: SARSA 1 + SARSA 2, CACLA, then SARSA 3 + SARSA 4).
 
     Examples:
         >>> from safe_rl.training import ExperimentConfig
@@ -62,13 +62,13 @@ def start_order(groups: list[list[ExperimentConfig]]) -> list[list[ExperimentCon
         >>> [[m.name for m in g] for g in start_order([[a], [b], [c]])]
         [['a'], ['c'], ['b']]
     """
-    remaining = sorted(groups, key=group_cost, reverse=True)
+    remaining = [(step_layout(g), g) for g in sorted(groups, key=group_cost, reverse=True)]
     order, seen = [], set()
     while remaining:
-        pick = next((g for g in remaining if step_layout(g) not in seen), remaining[0])
+        pick = next((item for item in remaining if item[0] not in seen), remaining[0])
         remaining.remove(pick)
-        order.append(pick)
-        seen.add(step_layout(pick))
+        order.append(pick[1])
+        seen.add(pick[0])
     return order
 
 
@@ -92,7 +92,7 @@ def plan(configs: list[ExperimentConfig], workers: int, *, share_lanes: bool = T
     groups are assigned longest first to the least-loaded worker.
 
     ``alongside`` is work done beside the groups on the same cores (the reproduction's reference
-    rows, which the engine runs from the start), as a fraction of the groups' whole cost. The
+    rows, which the engine runs on the first core that frees), as a fraction of the groups' whole cost. The
     predicted makespan is then the larger of the longest worker's load and the whole work,
     groups and ``alongside``, over the workers: a plan that needs less work in all may finish
     first although one of its workers has more to do.

@@ -122,9 +122,10 @@ def dopri5_advance(rhs: Rhs, event: Callable | None, rtol: float, atol: float, d
     """One step attempt of every active lane (:func:`dopri5_attempt`), accepted or rejected by the
     error and (with ``lyapunov``) the CLF allowance, and the step size controlled. A lane that is
     not active is left exactly as it is, so attempts past a lane's end change nothing (several of
-    them can run in one compiled call). The rare branches (a goal entry to locate, lanes that
-    cannot proceed) run only where a lane needs them, and unconditionally under ``torch.compile``
-    (they change only the lanes their masks select)."""
+    them can run in one compiled call). The rare branches run only where a lane needs them: the
+    goal entry's location, most of an attempt's work, as a ``torch.cond`` branch under
+    ``torch.compile``; the hit and cannot-proceed updates (a ``where`` each, changing only the
+    lanes their masks select) unconditionally there."""
     x, k1, t, h, g0, l_start, active, hit, x_hit, t_hit, spent = lanes
     spent = spent + active.to(torch.int64)
     h_try = torch.minimum(h, duration - t).clamp_min(MIN_STEP)
@@ -134,7 +135,9 @@ def dopri5_advance(rhs: Rhs, event: Callable | None, rtol: float, atol: float, d
     # where an accepted step leaves the lane; the entry is located only in the rare attempts that
     # enter the goal (under torch.compile as a branch of the graph: it is most of an attempt's work)
     operands = (enter, x, k1, x_new, k7, h_try, t) + ((g0,) if g0 is not None else ())
-    if torch.compiler.is_compiling():
+    if event is None:  # (no goal: no attempt enters one)
+        x_end, t_end = x_new, t + h_try
+    elif torch.compiler.is_compiling():
         x_end, t_end = torch.cond(enter.any(), functools.partial(_enter_goal, event),
                                   functools.partial(_stay_outside, event), operands)
     elif bool(enter.any()):
@@ -193,6 +196,18 @@ def dopri5_advances(count: int, *args) -> Dopri5Lanes:
     return lanes
 
 
+def dopri5_functions(rhs: Rhs, duration: float, *, event: Callable | None, rtol: float, atol: float,
+                     max_attempts: int = MAX_ATTEMPTS, lyapunov: Callable | None = None, slack: float = 0.0,
+                     attempts_per_call: int = 1) -> tuple[Callable, Callable]:
+    """``(start, advance)`` of :func:`integrate_dopri5` for these settings: ``start(x0, w)`` is
+    :func:`dopri5_start`, ``advance(w, lanes)`` runs ``attempts_per_call`` attempts
+    (:func:`dopri5_advances`). What a compiled interval compiles, so both paths share one definition."""
+    start = functools.partial(dopri5_start, rhs, duration=duration, event=event, lyapunov=lyapunov)
+    advance = functools.partial(dopri5_advances, attempts_per_call, rhs, event, rtol, atol, duration, max_attempts,
+                                lyapunov, slack)
+    return start, advance
+
+
 def integrate_dopri5(rhs: Rhs, x0: torch.Tensor, w: torch.Tensor, duration: float, *,
                      event: Callable | None = None, rtol: float = 1e-6, atol: float = 1e-9,
                      max_attempts: int = MAX_ATTEMPTS, advance_fn: Callable | None = None,
@@ -213,21 +228,19 @@ def integrate_dopri5(rhs: Rhs, x0: torch.Tensor, w: torch.Tensor, duration: floa
             larger than :data:`MIN_STEP` (the error cannot be met); one that falls behind pace
             (:func:`behind_pace`: it crawls, as a state far outside every certified set does) or
             spends ``max_attempts``. The interval's cost is bounded whatever the state.
-        advance_fn: optional compiled ``functools.partial(dopri5_advances, count, rhs, event, rtol,
-            atol, duration, max_attempts, lyapunov, slack)``, called as ``advance_fn(w, lanes)``
-            until no lane is active.
-        start_fn: optional compiled ``functools.partial(dopri5_start, rhs, duration=duration,
-            event=event, lyapunov=lyapunov)``, called as ``start_fn(x0, w)``.
+        advance_fn, start_fn: optional compiled forms of :func:`dopri5_functions`' ``advance`` and
+            ``start`` for the same settings (they then carry them: ``start_fn(x0, w)``, then
+            ``advance_fn(w, lanes)`` until no lane is active).
         lyapunov: ``L(x) -> (N,)`` of a closed loop that descends by construction: a step is then
             accepted only if its end state (or goal entry) lies within
             :func:`~safe_rl.integration.clf.descent_allowance` of the lane's ``L`` at the interval's
             start with this ``slack``; otherwise it is rejected and shrunk (by :data:`CLF_SHRINK` at
             least). A lane whose ``L`` at the start is not finite ends NaN at once.
     """
-    lanes = (start_fn(x0, w) if start_fn is not None
-             else dopri5_start(rhs, x0, w, duration=duration, event=event, lyapunov=lyapunov))
-    advance = advance_fn or functools.partial(dopri5_advances, 1, rhs, event, rtol, atol, duration, max_attempts,
-                                              lyapunov, slack)
+    start, advance = dopri5_functions(rhs, duration, event=event, rtol=rtol, atol=atol, max_attempts=max_attempts,
+                                      lyapunov=lyapunov, slack=slack)
+    start, advance = start_fn or start, advance_fn or advance
+    lanes = start(x0, w)
     while bool(lanes.active.any()):
         lanes = advance(w, lanes)
     x = torch.where(lanes.hit, lanes.x_hit, lanes.x)

@@ -10,7 +10,7 @@ from typing import Callable, Literal
 import torch
 
 from safe_rl.integration.clf import DEFAULT_SLACK
-from safe_rl.integration.dopri5 import MAX_ATTEMPTS, dopri5_advances, dopri5_start, integrate_dopri5
+from safe_rl.integration.dopri5 import dopri5_functions, integrate_dopri5
 from safe_rl.integration.events import IntervalResult
 from safe_rl.integration.native import NativeDopri5, NativeRK4, NativeSystem, NativeUnavailable
 from safe_rl.integration.rk4 import (as_columns, check_substeps, event_as_columns, integrate_rk4, rk4_chunk,
@@ -24,8 +24,8 @@ Method = Literal["dopri5", "rk4"]
 #: into several kernels with a buffer allocated per call for each value between them; a larger
 #: limit fuses a chunk into a couple of kernels with few buffers, faster per call and the same
 #: numbers bitwise (pointwise fusion does not reorder arithmetic); the fixed shapes are not
-#: re-asserted on every call. (The compiles keep dynamo's default ``dynamic=None``: a first compile
-#: has static shapes either way, and ``dynamic=False`` re-applies a config patch on every call.)
+#: re-asserted on every call. (The compiles are ``dynamic=False``: every Integrator of the process
+#: shares their cache, and a new lane count must compile static graphs again, not dynamic ones.)
 COMPILE_OPTIONS = {"max_fusion_size": 4096, "size_asserts": False}
 
 #: step attempts of the torch Dormand–Prince in one compiled call: its lanes are tested for the
@@ -130,14 +130,14 @@ class Integrator:
             step = functools.partial(rk4_chunk, self.rhs, self.event, h, c.chunk)
             if c.compile and self.event is not None:
                 refine = functools.partial(rk4_refine, self.event, h, self.duration)
-                self._refine = torch.compile(refine)
+                self._refine = torch.compile(refine, dynamic=False)
         else:
-            step = functools.partial(dopri5_advances, ADVANCES_PER_CALL, rhs, event, c.rtol, c.atol, self.duration,
-                                     MAX_ATTEMPTS, lyapunov, self.slack or 0.0)
+            start, step = dopri5_functions(rhs, self.duration, event=event, rtol=c.rtol, atol=c.atol,
+                                           lyapunov=lyapunov, slack=self.slack or 0.0,
+                                           attempts_per_call=ADVANCES_PER_CALL)
             if c.compile:  # (the interval's first stage and checks: one more small graph)
-                self._start = torch.compile(functools.partial(dopri5_start, rhs, duration=self.duration, event=event,
-                                                              lyapunov=lyapunov), options=COMPILE_OPTIONS)
-        self._step = torch.compile(step, options=COMPILE_OPTIONS) if c.compile else step
+                self._start = torch.compile(start, dynamic=False, options=COMPILE_OPTIONS)
+        self._step = torch.compile(step, dynamic=False, options=COMPILE_OPTIONS) if c.compile else step
         self.native, fallback = self._native_kernel(native, device, dtype)
         #: what runs, decided once here: ``native-rk4``, ``native-dopri5``, ``compiled-rk4``,
         #: ``eager-rk4``, ``compiled-dopri5`` or ``eager-dopri5``

@@ -68,6 +68,7 @@ def hamiltonian_field(system: ControlAffineSystem, x: torch.Tensor, p: torch.Ten
     ``u`` defaults to the bang-bang minimiser of ``H``; ``ṗ = −∂H/∂x`` with ``u`` held (it is
     piecewise constant): one vector-Jacobian product of the system's own ``f + g·u``
     (``torch.func.vjp``, which ``torch.compile`` traces; zero where ``ẋ`` does not depend on ``x``).
+    The outputs carry autograd history only if ``x`` or ``p`` do (the scan runs under ``no_grad``).
     """
     low, high = system.control_low.to(x), system.control_high.to(x)
     if system.control_dim != 1:
@@ -133,6 +134,11 @@ def extremal_advance(system: ControlAffineSystem, step: float, x: torch.Tensor, 
 COMPILE_LANE_STEPS = 10_000_000
 
 
+def _compiles(lanes: int, horizon: float, step: float) -> bool:
+    """Whether a scan of ``lanes`` directions over ``horizon`` compiles its node by default."""
+    return lanes * math.ceil(horizon / step) >= COMPILE_LANE_STEPS
+
+
 @dataclass
 class Switching:
     """The switching function ``pᵀg`` of every lane of a recorded scan at each of its nodes."""
@@ -182,7 +188,7 @@ def scan_extremals(system: ControlAffineSystem, directions: torch.Tensor, horizo
     k = directions.shape[0]
     steps = int(math.ceil(horizon / step))
     if compile is None:
-        compile = k * steps >= COMPILE_LANE_STEPS
+        compile = _compiles(k, horizon, step)
     advance = functools.partial(extremal_advance, system)
     if compile:
         advance = torch.compile(advance, dynamic=True)
@@ -269,7 +275,7 @@ def time_optimal_by_extremals(system: ControlAffineSystem, *, directions: int = 
         raise ValueError(f"the extremal scan handles one control input, got {system.control_dim}")
     dirs, exhaustive = costate_directions(system.state_dim, directions)
     if compile is None:
-        compile = len(dirs) * math.ceil(horizon / step) >= COMPILE_LANE_STEPS
+        compile = _compiles(len(dirs), horizon, step)
     # (the scan ends once the fastest separate basins are known: the later entries change nothing)
     entry = scan_extremals(system, dirs, horizon, step, compile=compile,
                            enough=lambda e: len(_basins(e.numpy(), basins)) >= basins).numpy()

@@ -20,7 +20,7 @@ log = logging.getLogger(__name__)
 #: what the reference rows cost beside Table 1's training, as a fraction of it: the
 #: ``reference_rows_seconds`` of ``timings.json`` over the sum of its groups' seconds, from
 #: ``bash scripts/main.sh`` with empty caches (the schedule counts this work, which shares the cores)
-REFERENCE_ROWS_SHARE = 0.16
+REFERENCE_ROWS_SHARE = 0.17
 
 
 def reproduce(suite_path: str | Path, out_dir: str | Path | Storage, *, quick: bool = False, resume: bool = False,

@@ -95,7 +95,7 @@ def run_sweep(path: str | Path, out_dir: str | Path | Storage, *, resume: bool =
 
     Points that differ only in seed, runs (or SARSA's values) train as blocks of lanes of one
     env (:mod:`safe_rl.training.lane_groups`); the groups run as Ray tasks
-    (:func:`safe_rl.execution.engine.run_groups`), longest first.
+    (:func:`safe_rl.execution.engine.run_groups`) in :func:`~safe_rl.execution.schedule.start_order`.
 
     A few seconds, plus Ray's start:
 

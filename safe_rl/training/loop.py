@@ -64,8 +64,8 @@ def fingerprint(cfg: ExperimentConfig | Sequence[ExperimentConfig]) -> str:
 
 
 #: a run of at least this many trials compiles the torch interval of a system without a native
-#: kernel (when the experiment compiles its step): the compile (seconds, once) is repaid many times
-#: over by the cheaper step; shorter runs (smoke tests, ``--quick``) stay eager
+#: kernel (when the experiment compiles its step): the compile (tens of seconds, once: docs/speed.md)
+#: is repaid over the run by the cheaper steps; shorter runs (smoke tests, ``--quick``) stay eager
 AUTO_COMPILE_TRIALS = 50
 
 
