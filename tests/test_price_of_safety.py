@@ -70,6 +70,7 @@ def test_hold_optimum_is_never_below_the_continuous_one(di_extremal):
     assert max(abs(u) for u in hold.torques) <= di.params.u_max
 
 
+@pytest.mark.slow
 def test_safe_family_rollout_is_never_slower_than_its_bases_and_is_achieved():
     di = DoubleIntegrator()
     r = best_family_policy("double_integrator", values=5, bases=[0.0, 0.31, 1.0])
@@ -209,6 +210,7 @@ def test_grouped_continuity_jacobian_is_slsqps_one_at_a_time_jacobian_bit_for_bi
         assert np.array_equal(dense, grouped), np.abs(dense - grouped).max()
 
 
+@pytest.mark.slow
 def test_a_lanes_recorded_arcs_in_a_fan_are_those_of_its_direction_scanned_alone():
     """The arcs the finest fan records for a lane (where the fastest extremal's come from) are
     the switch times and torques of that direction scanned by itself, to rounding."""
