@@ -121,8 +121,7 @@ def dopri5_advance(rhs: Rhs, event: Callable | None, rtol: float, atol: float, d
                    lyapunov: Callable | None, slack: float, w: torch.Tensor, lanes: Dopri5Lanes) -> Dopri5Lanes:
     """One step attempt of every active lane (:func:`dopri5_attempt`), accepted or rejected by the
     error and (with ``lyapunov``) the CLF allowance, and the step size controlled. A lane that is
-    not active is left exactly as it is, so attempts past a lane's end change nothing (several of
-    them can run in one compiled call). The rare branches run only where a lane needs them: the
+    not active is left exactly as it is, so attempts past a lane's end change nothing. The rare branches run only where a lane needs them: the
     goal entry's location, most of an attempt's work, as a ``torch.cond`` branch under
     ``torch.compile``; the hit and cannot-proceed updates (a ``where`` each, changing only the
     lanes their masks select) unconditionally there."""
@@ -134,15 +133,13 @@ def dopri5_advance(rhs: Rhs, event: Callable | None, rtol: float, atol: float, d
     enter = accept & inside
     # where an accepted step leaves the lane; the entry is located only in the rare attempts that
     # enter the goal (under torch.compile as a branch of the graph: it is most of an attempt's work)
-    operands = (enter, x, k1, x_new, k7, h_try, t) + ((g0,) if g0 is not None else ())
-    if event is None:  # (no goal: no attempt enters one)
-        x_end, t_end = x_new, t + h_try
-    elif torch.compiler.is_compiling():
+    operands = (enter, x, k1, x_new, k7, h_try, t, g0)
+    if event is not None and torch.compiler.is_compiling():
         x_end, t_end = torch.cond(enter.any(), functools.partial(_enter_goal, event),
                                   functools.partial(_stay_outside, event), operands)
-    elif bool(enter.any()):
+    elif event is not None and bool(enter.any()):
         x_end, t_end = _enter_goal(event, *operands)
-    else:
+    else:  # (no attempt entered the goal, or there is none)
         x_end, t_end = x_new, t + h_try
     clf_reject = None
     if lyapunov is not None:  # L must stay within its allowance, or the step is rejected
@@ -175,36 +172,25 @@ def dopri5_advance(rhs: Rhs, event: Callable | None, rtol: float, atol: float, d
     return Dopri5Lanes(x, k1, t, h, g0, l_start, active, hit, x_hit, t_hit, spent)
 
 
-def _enter_goal(event, enter, x, k1, x_new, k7, h, t, g0=None):
+def _enter_goal(event, enter, x, k1, x_new, k7, h, t, g0):
     """Where each lane's accepted attempt ends: at the located goal entry where it ``enter``s."""
     _, s_hit, x_at = first_crossing(event, x, k1, x_new, k7, h, g0)
     return torch.where(enter, x_at, x_new), torch.where(enter, t + s_hit * h, t + h)
 
 
-def _stay_outside(event, enter, x, k1, x_new, k7, h, t, g0=None):
+def _stay_outside(event, enter, x, k1, x_new, k7, h, t, g0):
     """Where each lane's accepted attempt ends when none enters the goal: its end."""
     return x_new.clone(), t + h
 
 
-def dopri5_advances(count: int, *args) -> Dopri5Lanes:
-    """``count`` successive :func:`dopri5_advance` calls (``args``: its arguments): what one
-    compiled call of the torch interval runs, so that its lanes are tested for the end once per
-    ``count`` attempts."""
-    *settings, w, lanes = args
-    for _ in range(count):
-        lanes = dopri5_advance(*settings, w, lanes)
-    return lanes
-
-
 def dopri5_functions(rhs: Rhs, duration: float, *, event: Callable | None, rtol: float, atol: float,
-                     max_attempts: int = MAX_ATTEMPTS, lyapunov: Callable | None = None, slack: float = 0.0,
-                     attempts_per_call: int = 1) -> tuple[Callable, Callable]:
+                     max_attempts: int = MAX_ATTEMPTS, lyapunov: Callable | None = None,
+                     slack: float = 0.0) -> tuple[Callable, Callable]:
     """``(start, advance)`` of :func:`integrate_dopri5` for these settings: ``start(x0, w)`` is
-    :func:`dopri5_start`, ``advance(w, lanes)`` runs ``attempts_per_call`` attempts
-    (:func:`dopri5_advances`). What a compiled interval compiles, so both paths share one definition."""
+    :func:`dopri5_start`, ``advance(w, lanes)`` one :func:`dopri5_advance`. What a compiled
+    interval compiles, so both paths share one definition."""
     start = functools.partial(dopri5_start, rhs, duration=duration, event=event, lyapunov=lyapunov)
-    advance = functools.partial(dopri5_advances, attempts_per_call, rhs, event, rtol, atol, duration, max_attempts,
-                                lyapunov, slack)
+    advance = functools.partial(dopri5_advance, rhs, event, rtol, atol, duration, max_attempts, lyapunov, slack)
     return start, advance
 
 
@@ -228,8 +214,8 @@ def integrate_dopri5(rhs: Rhs, x0: torch.Tensor, w: torch.Tensor, duration: floa
             larger than :data:`MIN_STEP` (the error cannot be met); one that falls behind pace
             (:func:`behind_pace`: it crawls, as a state far outside every certified set does) or
             spends ``max_attempts``. The interval's cost is bounded whatever the state.
-        advance_fn, start_fn: optional compiled forms of :func:`dopri5_functions`' ``advance`` and
-            ``start`` for the same settings (they then carry them: ``start_fn(x0, w)``, then
+        advance_fn, start_fn: :func:`dopri5_functions`' ``advance`` and ``start`` for the same
+            settings, e.g. compiled (given both, they carry the settings: ``start_fn(x0, w)``, then
             ``advance_fn(w, lanes)`` until no lane is active).
         lyapunov: ``L(x) -> (N,)`` of a closed loop that descends by construction: a step is then
             accepted only if its end state (or goal entry) lies within
@@ -237,12 +223,14 @@ def integrate_dopri5(rhs: Rhs, x0: torch.Tensor, w: torch.Tensor, duration: floa
             start with this ``slack``; otherwise it is rejected and shrunk (by :data:`CLF_SHRINK` at
             least). A lane whose ``L`` at the start is not finite ends NaN at once.
     """
-    start, advance = dopri5_functions(rhs, duration, event=event, rtol=rtol, atol=atol, max_attempts=max_attempts,
-                                      lyapunov=lyapunov, slack=slack)
-    start, advance = start_fn or start, advance_fn or advance
+    start, advance = start_fn, advance_fn
+    if start is None or advance is None:
+        start, advance = dopri5_functions(rhs, duration, event=event, rtol=rtol, atol=atol,
+                                          max_attempts=max_attempts, lyapunov=lyapunov, slack=slack)
     lanes = start(x0, w)
+    attempts = 0
     while bool(lanes.active.any()):
+        attempts += 1
         lanes = advance(w, lanes)
     x = torch.where(lanes.hit, lanes.x_hit, lanes.x)
-    attempts = int(lanes.spent.max()) if lanes.spent.numel() else 0  # the batched loop's attempts
     return IntervalResult(x=x, hit=lanes.hit.squeeze(-1), hit_time=lanes.t_hit.squeeze(-1), attempts=attempts)

@@ -28,10 +28,6 @@ Method = Literal["dopri5", "rk4"]
 #: shares their cache, and a new lane count must compile static graphs again, not dynamic ones.)
 COMPILE_OPTIONS = {"max_fusion_size": 4096, "size_asserts": False}
 
-#: step attempts of the torch Dormand–Prince in one compiled call: its lanes are tested for the
-#: interval's end once per call (an attempt on a lane that has ended changes nothing)
-ADVANCES_PER_CALL = 1
-
 
 #: the tolerances dopri5 accepts: up to MATLAB ode45's default rtol (1e-3), down to a few ulps
 TOLERANCE_RANGE = {"rtol": (1e-12, 1e-3), "atol": (1e-15, 1e-3)}
@@ -133,10 +129,9 @@ class Integrator:
                 self._refine = torch.compile(refine, dynamic=False)
         else:
             start, step = dopri5_functions(rhs, self.duration, event=event, rtol=c.rtol, atol=c.atol,
-                                           lyapunov=lyapunov, slack=self.slack or 0.0,
-                                           attempts_per_call=ADVANCES_PER_CALL)
-            if c.compile:  # (the interval's first stage and checks: one more small graph)
-                self._start = torch.compile(start, dynamic=False, options=COMPILE_OPTIONS)
+                                           lyapunov=lyapunov, slack=self.slack or 0.0)
+            # (the interval's first stage and checks: compiled, one more small graph)
+            self._start = torch.compile(start, dynamic=False, options=COMPILE_OPTIONS) if c.compile else start
         self._step = torch.compile(step, dynamic=False, options=COMPILE_OPTIONS) if c.compile else step
         self.native, fallback = self._native_kernel(native, device, dtype)
         #: what runs, decided once here: ``native-rk4``, ``native-dopri5``, ``compiled-rk4``,
@@ -191,5 +186,5 @@ class Integrator:
                                  chunk=c.chunk, chunk_fn=self._step, refine_fn=self._refine, columns=True,
                                  lyapunov=self.lyapunov, slack=self.slack or 0.0)
         return integrate_dopri5(self.rhs, x, w, self.duration, event=self.event, rtol=c.rtol,
-                                atol=c.atol, advance_fn=self._step if c.compile else None, start_fn=self._start,
+                                atol=c.atol, advance_fn=self._step, start_fn=self._start,
                                 lyapunov=self.lyapunov, slack=self.slack or 0.0)

@@ -86,7 +86,7 @@ def _compiled_step(key: str, fullgraph: bool):
     a graph is reused only by steps with the same key: everything the step reads that is not a
     tensor is in it (every config value but the seed and the name; the env's system, its
     parameters, interval, step limit, integrator and audit tolerance; the lanes of each block,
-    which the random numbers are laid out by, and so the lane count). Tensors — states,
+    which the random numbers are laid out by, and so the lane count, their sum). Tensors — states,
     weights, the per-lane value table — are inputs of the graph, and only their shapes, dtypes
     and strides are guarded (checking every config constant on every call costs more than a
     20-lane step's arithmetic).
@@ -150,7 +150,7 @@ class TrainingStep:
                         self.transition.constraint.certified_floor,
                         dataclasses.asdict(integrator.config),
                         integrator.backend, getattr(integrator.native, "handle", None), str(self.device),
-                        self.trials, tuple(agent.block_sizes), base.batch_size[0]))
+                        self.trials, tuple(agent.block_sizes)))
             self._fn = functools.partial(_compiled_step(key, fullgraph=whole), self)
             log.info("training step: compiled, %s (%s interval)", "one graph" if whole else
                      "two graphs around the interval", integrator.backend)
