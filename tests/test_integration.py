@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import math
 
 import numpy as np
@@ -41,7 +42,7 @@ def _batched_end_times(config: IntegratorConfig, fractions=FRACTIONS) -> list[fl
     return end.tolist()
 
 
-@pytest.mark.parametrize("config", [IntegratorConfig(),
+@pytest.mark.parametrize("config", [pytest.param(IntegratorConfig(), marks=pytest.mark.slow),
                                     pytest.param(IntegratorConfig(method="rk4"), marks=pytest.mark.long)],
                          ids=["dopri5", "rk4"])
 def test_end_times_agree_with_scipy(config, scipy_end_times):
@@ -181,10 +182,11 @@ def test_rk4_columns_and_branch_free_refinement_equal_the_plain_path():
 
 
 @pytest.mark.long
-def test_the_compiled_torch_dopri5_interval_is_the_eager_one():
-    """A system without a C closed loop runs the torch Dormand–Prince compiled (its step attempts
-    as graphs, the goal entry a branch of them): the same intervals as the eager definition, to
-    rounding, with lanes that enter the goal, lanes that do not and a lane that cannot start."""
+def test_the_compiled_torch_dopri5_interval_is_the_eager_one(caplog):
+    """A system without a C closed loop runs the torch Dormand–Prince compiled (the interval one
+    graph, its step attempts a while-loop in it, the goal entry a branch of an attempt): the same
+    intervals as the eager definition, to rounding, with lanes that enter the goal, lanes that do
+    not and a lane that cannot start, and the same attempts."""
     from safe_rl.integration.integrator import IntegratorConfig
     from safe_rl.systems import Pendulum
 
@@ -204,14 +206,74 @@ def test_the_compiled_torch_dopri5_interval_is_the_eager_one():
                           prepare=p.prepare_param, lyapunov=p.lyapunov)
 
     eager, compiled = integrator(False), integrator(True)
-    for _ in range(2):  # the second call runs the graphs compiled by the first
-        a, b = eager(x, w), compiled(x, w)
-        assert compiled.backend == "compiled-dopri5"
+    for _ in range(2):  # the second call runs the graph compiled by the first
+        with caplog.at_level(logging.WARNING, logger="safe_rl.integration.integrator"):
+            a, b = eager(x, w), compiled(x, w)
+        assert compiled.backend == "compiled-dopri5" and not caplog.records  # compiled, no fallback
         assert torch.equal(a.hit, b.hit) and bool(a.hit.any()) and not bool(a.hit[:-1].all())
         torch.testing.assert_close(b.x, a.x, rtol=1e-10, atol=1e-12, equal_nan=True)
         torch.testing.assert_close(b.hit_time, a.hit_time, rtol=0, atol=1e-10)
-        assert bool(torch.isnan(b.x[-1]).all()) and abs(a.attempts - b.attempts) <= 1
+        assert bool(torch.isnan(b.x[-1]).all()) and a.attempts == b.attempts
     # without a goal event (no attempt enters one): the same, and no lane is hit
     a, b = integrator(False, event=None)(x, w), integrator(True, event=None)(x, w)
     assert not bool(a.hit.any()) and not bool(b.hit.any())
     torch.testing.assert_close(b.x, a.x, rtol=1e-10, atol=1e-12, equal_nan=True)
+
+
+def test_a_vector_field_that_cannot_be_compiled_whole_runs_eagerly_with_a_warning(caplog):
+    """The compiled Dormand–Prince interval is one graph (its attempts a loop in it), which a graph
+    break in the system's code cannot sit inside: the integrator then says so and runs the same
+    definition eagerly, with the eager numbers, instead of failing the run (as past the limit of
+    compiles one function may keep: below)."""
+    from safe_rl.integration.integrator import IntegratorConfig
+    from safe_rl.systems import Pendulum
+
+    p = Pendulum()
+
+    def untraceable(x, w):  # e.g. a call torch.compile cannot trace: a graph break
+        torch._dynamo.graph_break()
+        return p.closed_loop_prepared(x, w)
+
+    x = p.start_state(4)
+    x[:, 1] = torch.linspace(0.1, 1.0, 4, dtype=torch.float64)
+    w = torch.full((4, 1), 0.3, dtype=torch.float64)
+    compiled = Integrator(untraceable, p.goal_event, 0.25, IntegratorConfig(method="dopri5", compile=True),
+                          prepare=p.prepare_param, lyapunov=p.lyapunov)
+    eager = Integrator(untraceable, p.goal_event, 0.25, IntegratorConfig(method="dopri5"),
+                       prepare=p.prepare_param, lyapunov=p.lyapunov)
+    assert compiled.backend == "compiled-dopri5"
+    with caplog.at_level(logging.WARNING, logger="safe_rl.integration.integrator"):
+        a, b = compiled(x, w), eager(x, w)
+    assert compiled.backend == "eager-dopri5"
+    assert any("could not be compiled" in r.getMessage() for r in caplog.records)
+    assert torch.equal(a.x, b.x) and torch.equal(a.hit, b.hit) and a.attempts == b.attempts > 0
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="safe_rl.integration.integrator"):
+        assert torch.equal(compiled(x, w).x, b.x)  # and stays eager, without another warning
+    assert not caplog.records
+
+
+
+def test_a_compile_past_its_recompile_limit_runs_eagerly_with_a_warning(caplog):
+    """A whole-graph compile fails, rather than falling back, once its function has reached its
+    recompile limit: the interval then runs eagerly too, with the eager numbers."""
+    from safe_rl.integration.integrator import IntegratorConfig
+    from safe_rl.systems import Pendulum
+
+    p = Pendulum()
+    compiled = Integrator(p.closed_loop_prepared, p.goal_event, 0.25, IntegratorConfig(method="dopri5", compile=True),
+                          prepare=p.prepare_param, lyapunov=p.lyapunov)
+    eager = Integrator(p.closed_loop_prepared, p.goal_event, 0.25, IntegratorConfig(method="dopri5"),
+                       prepare=p.prepare_param, lyapunov=p.lyapunov)
+
+    def at_the_limit(x, w):  # what the compiled interval raises there (with fullgraph=True)
+        raise torch._dynamo.exc.FailOnRecompileLimitHit("Hard failure due to fullgraph=True")
+
+    compiled._step = at_the_limit
+    x = p.start_state(3)
+    w = torch.full((3, 1), 0.3, dtype=torch.float64)
+    with caplog.at_level(logging.WARNING, logger="safe_rl.integration.integrator"):
+        a = compiled(x, w)
+    assert compiled.backend == "eager-dopri5" and "FailOnRecompileLimitHit" in caplog.text
+    b = eager(x, w)
+    assert torch.equal(a.x, b.x) and a.attempts == b.attempts

@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import logging
-import stat
 import math
+import os
+import stat
 
 import pytest
 import torch
@@ -208,7 +209,9 @@ def test_a_planted_library_is_never_loaded(monkeypatch, tmp_path, caplog):
                        'void safe_rl_rk4_interval(void) {}\n')
         import subprocess
 
-        subprocess.run(["cc", "-shared", "-fPIC", "-o", str(lib), str(src)], check=True)
+        planted = tmp_path / "planted.so"
+        subprocess.run(["cc", "-shared", "-fPIC", "-o", str(planted), str(src)], check=True)
+        os.replace(planted, lib)  # a new file: the library this process has loaded stays as it was
         native_mod.build.cache_clear()
         with caplog.at_level(logging.WARNING):
             step = NativeRK4(p.native_system(), 0.25, 40)
@@ -242,7 +245,11 @@ def test_a_library_changed_after_its_build_is_rebuilt(monkeypatch, tmp_path, cap
         assert stat.S_IMODE(tmp_path.stat().st_mode) == 0o700
         data = bytearray(lib.read_bytes())
         data[-1] ^= 0xFF
-        lib.write_bytes(bytes(data))
+        # written as a new file and moved over it: changing the loaded library's own pages in
+        # place would change the code this process runs (a crash at exit)
+        changed = tmp_path / "changed.so"
+        changed.write_bytes(bytes(data))
+        os.replace(changed, lib)
         native_mod.build.cache_clear()
         with caplog.at_level(logging.WARNING):
             NativeRK4(p.native_system(), 0.25, 40)

@@ -187,17 +187,61 @@ def dopri5_functions(rhs: Rhs, duration: float, *, event: Callable | None, rtol:
                      max_attempts: int = MAX_ATTEMPTS, lyapunov: Callable | None = None,
                      slack: float = 0.0) -> tuple[Callable, Callable]:
     """``(start, advance)`` of :func:`integrate_dopri5` for these settings: ``start(x0, w)`` is
-    :func:`dopri5_start`, ``advance(w, lanes)`` one :func:`dopri5_advance`. What a compiled
-    interval compiles, so both paths share one definition."""
+    :func:`dopri5_start`, ``advance(w, lanes)`` one :func:`dopri5_advance`."""
     start = functools.partial(dopri5_start, rhs, duration=duration, event=event, lyapunov=lyapunov)
     advance = functools.partial(dopri5_advance, rhs, event, rtol, atol, duration, max_attempts, lyapunov, slack)
     return start, advance
 
 
+#: the fields of :class:`Dopri5Lanes` no attempt changes: a compiled loop closes over them instead
+#: of carrying them (torch's ``while_loop`` refuses a carried value returned unchanged, an alias)
+_LOOP_INVARIANT = ("l_start",)
+
+
+def dopri5_interval(start: Callable, advance: Callable, x0: torch.Tensor, w: torch.Tensor
+                    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """One interval of :func:`dopri5_functions`' ``start`` and ``advance``: ``(x, hit, hit_time,
+    attempts)``, the end state (the goal entry where a lane entered), ``(N,)`` whether and when,
+    and the slowest lane's attempts (a 0-d tensor: each loop pass is one attempt of every lane
+    still active, so the passes are the slowest lane's attempts).
+
+    Eagerly, the attempts run in a Python loop; under ``torch.compile`` as a ``torch.while_loop``
+    of the same ``advance``, so the whole interval is one graph (one call, whatever the attempts).
+    """
+    lanes = start(x0, w)
+    if torch.compiler.is_compiling():
+        lanes = _while_active(advance, w, lanes)
+    else:
+        while bool(lanes.active.any()):
+            lanes = advance(w, lanes)
+    x = torch.where(lanes.hit, lanes.x_hit, lanes.x)
+    attempts = lanes.spent.max() if lanes.spent.numel() else lanes.spent.new_zeros(())  # (no lanes: none)
+    return x, lanes.hit.squeeze(-1), lanes.t_hit.squeeze(-1), attempts
+
+
+def _while_active(advance: Callable, w: torch.Tensor, lanes: Dopri5Lanes) -> Dopri5Lanes:
+    """``advance`` until no lane is active, as a ``torch.while_loop`` (the fields that are
+    ``None`` or loop-invariant are closed over, not carried)."""
+    fixed = {k: v for k, v in lanes._asdict().items() if v is None or k in _LOOP_INVARIANT}
+    carried = [k for k in Dopri5Lanes._fields if k not in fixed]
+
+    def whole(values) -> Dopri5Lanes:
+        return Dopri5Lanes(**fixed, **dict(zip(carried, values)))
+
+    def active(*values):
+        return whole(values).active.any()
+
+    def attempt(*values):
+        new = advance(w, whole(values))
+        return tuple(getattr(new, k) for k in carried)
+
+    return whole(torch.while_loop(active, attempt, tuple(getattr(lanes, k) for k in carried)))
+
+
 def integrate_dopri5(rhs: Rhs, x0: torch.Tensor, w: torch.Tensor, duration: float, *,
                      event: Callable | None = None, rtol: float = 1e-6, atol: float = 1e-9,
-                     max_attempts: int = MAX_ATTEMPTS, advance_fn: Callable | None = None,
-                     start_fn: Callable | None = None, lyapunov: Callable | None = None,
+                     max_attempts: int = MAX_ATTEMPTS, interval_fn: Callable | None = None,
+                     lyapunov: Callable | None = None,
                      slack: float = 0.0) -> IntervalResult:
     """Integrate every lane of ``x0`` (``(N, n)``) over ``[0, duration]`` with ``w`` held.
 
@@ -214,23 +258,18 @@ def integrate_dopri5(rhs: Rhs, x0: torch.Tensor, w: torch.Tensor, duration: floa
             larger than :data:`MIN_STEP` (the error cannot be met); one that falls behind pace
             (:func:`behind_pace`: it crawls, as a state far outside every certified set does) or
             spends ``max_attempts``. The interval's cost is bounded whatever the state.
-        advance_fn, start_fn: :func:`dopri5_functions`' ``advance`` and ``start`` for the same
-            settings, e.g. compiled (given both, they carry the settings: ``start_fn(x0, w)``, then
-            ``advance_fn(w, lanes)`` until no lane is active).
+        interval_fn: :func:`dopri5_interval` of :func:`dopri5_functions` for the same settings,
+            e.g. compiled (given, it carries the settings: ``interval_fn(x0, w)``).
         lyapunov: ``L(x) -> (N,)`` of a closed loop that descends by construction: a step is then
             accepted only if its end state (or goal entry) lies within
             :func:`~safe_rl.integration.clf.descent_allowance` of the lane's ``L`` at the interval's
             start with this ``slack``; otherwise it is rejected and shrunk (by :data:`CLF_SHRINK` at
             least). A lane whose ``L`` at the start is not finite ends NaN at once.
     """
-    start, advance = start_fn, advance_fn
-    if start is None or advance is None:
+    interval = interval_fn
+    if interval is None:
         start, advance = dopri5_functions(rhs, duration, event=event, rtol=rtol, atol=atol,
                                           max_attempts=max_attempts, lyapunov=lyapunov, slack=slack)
-    lanes = start(x0, w)
-    attempts = 0
-    while bool(lanes.active.any()):
-        attempts += 1
-        lanes = advance(w, lanes)
-    x = torch.where(lanes.hit, lanes.x_hit, lanes.x)
-    return IntervalResult(x=x, hit=lanes.hit.squeeze(-1), hit_time=lanes.t_hit.squeeze(-1), attempts=attempts)
+        interval = functools.partial(dopri5_interval, start, advance)
+    x, hit, hit_time, attempts = interval(x0, w)
+    return IntervalResult(x=x, hit=hit, hit_time=hit_time, attempts=int(attempts))

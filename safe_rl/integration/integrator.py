@@ -9,8 +9,9 @@ from typing import Callable, Literal
 
 import torch
 
+from safe_rl.compile_options import host_wrapper_options
 from safe_rl.integration.clf import DEFAULT_SLACK
-from safe_rl.integration.dopri5 import dopri5_functions, integrate_dopri5
+from safe_rl.integration.dopri5 import dopri5_functions, dopri5_interval, integrate_dopri5
 from safe_rl.integration.events import IntervalResult
 from safe_rl.integration.native import NativeDopri5, NativeRK4, NativeSystem, NativeUnavailable
 from safe_rl.integration.rk4 import (as_columns, check_substeps, event_as_columns, integrate_rk4, rk4_chunk,
@@ -27,6 +28,9 @@ Method = Literal["dopri5", "rk4"]
 #: re-asserted on every call. (The compiles are ``dynamic=False``: every Integrator of the process
 #: shares their cache, and a new lane count must compile static graphs again, not dynamic ones.)
 COMPILE_OPTIONS = {"max_fusion_size": 4096, "size_asserts": False}
+#: compiles of one function the process may keep (each Integrator's lane count is a static graph
+#: of the same code: past the limit a whole-graph compile would fail, not fall back)
+RECOMPILE_LIMIT = 64
 
 
 #: the tolerances dopri5 accepts: up to MATLAB ode45's default rtol (1e-3), down to a few ulps
@@ -48,7 +52,8 @@ class IntegratorConfig:
     atol: float = 1e-9
     substeps: int = 40  # rk4 only
     chunk: int = 5  # rk4 only: unrolled steps per (compiled) call
-    compile: bool = False  # torch.compile the inner step (the first call compiles: docs/speed.md)
+    #: ``torch.compile`` the RK4 chunk, or the whole dopri5 interval (the first call compiles: docs/speed.md)
+    compile: bool = False
     #: run each interval as one C loop (RK4, or the adaptive Dormand-Prince) when the system supplies
     #: its closed loop in C (``system.native_system()``, CPU, float64); otherwise the torch path above
     native: bool = False
@@ -83,11 +88,12 @@ def _describe(c: IntegratorConfig) -> str:
 class Integrator:
     """Integrates ``ẋ = rhs(x, w)`` over ``duration`` for every lane, locating goal entries.
 
-    The backend is chosen once, here, from the config and what can run (:attr:`backend`, stated
+    The backend is chosen here, from the config and what can run (:attr:`backend`, stated
     in one log line; a native kernel that cannot run falls back to the torch method with a
     warning saying why): ``native-rk4`` or ``native-dopri5`` (the system's C closed loop, one C
     loop per interval, CPU float64), else the torch ``rk4`` or ``dopri5``, compiled or eager as
-    configured.
+    configured (a dopri5 interval that cannot be compiled runs eagerly from its first call, with
+    a warning, and :attr:`backend` says so from then on).
 
     Examples:
         >>> import torch
@@ -118,7 +124,6 @@ class Integrator:
         self.slack = None if lyapunov is None else float(DEFAULT_SLACK if c.lyapunov_slack is None
                                                           else c.lyapunov_slack)
         self._refine = None
-        self._start = None
         if c.method == "rk4":  # rk4 runs on state columns (see safe_rl.integration.rk4)
             self.rhs = rhs_columns or as_columns(rhs)
             self.event = event_columns or (event_as_columns(event) if event is not None else None)
@@ -127,15 +132,19 @@ class Integrator:
             if c.compile and self.event is not None:
                 refine = functools.partial(rk4_refine, self.event, h, self.duration)
                 self._refine = torch.compile(refine, dynamic=False)
-        else:
-            start, step = dopri5_functions(rhs, self.duration, event=event, rtol=c.rtol, atol=c.atol,
-                                           lyapunov=lyapunov, slack=self.slack or 0.0)
-            # (the interval's first stage and checks: compiled, one more small graph)
-            self._start = torch.compile(start, dynamic=False, options=COMPILE_OPTIONS) if c.compile else start
-        self._step = torch.compile(step, dynamic=False, options=COMPILE_OPTIONS) if c.compile else step
+            self._step = torch.compile(step, dynamic=False, options=COMPILE_OPTIONS) if c.compile else step
+        else:  # the whole interval, its attempts a loop inside the graph when compiled
+            start, advance = dopri5_functions(rhs, self.duration, event=event, rtol=c.rtol, atol=c.atol,
+                                              lyapunov=lyapunov, slack=self.slack or 0.0)
+            self._eager_interval = functools.partial(dopri5_interval, start, advance)
+            # (on the CPU the attempts' loop then runs in C++: host_wrapper_options)
+            options = {**COMPILE_OPTIONS, **host_wrapper_options(device)}
+            self._step = (torch.compile(self._eager_interval, dynamic=False, fullgraph=True,
+                                        recompile_limit=RECOMPILE_LIMIT, options=options)
+                          if c.compile else self._eager_interval)
         self.native, fallback = self._native_kernel(native, device, dtype)
-        #: what runs, decided once here: ``native-rk4``, ``native-dopri5``, ``compiled-rk4``,
-        #: ``eager-rk4``, ``compiled-dopri5`` or ``eager-dopri5``
+        #: what runs: ``native-rk4``, ``native-dopri5``, ``compiled-rk4``, ``eager-rk4``,
+        #: ``compiled-dopri5`` or ``eager-dopri5`` (decided here, but for the fallback above)
         kind = "native" if self.native is not None else "compiled" if c.compile else "eager"
         self.backend = f"{kind}-{c.method}"
         if fallback:
@@ -178,13 +187,24 @@ class Integrator:
     @torch.compiler.disable
     def _torch_interval(self, x: torch.Tensor, w: torch.Tensor) -> IntervalResult:
         """The torch RK4 or dopri5 interval. A compiled training step does not trace it: the
-        interval runs as configured (its own compiled chunks, or eagerly) between the step's
-        graphs, rather than as thousands of traced nodes (minutes of compilation)."""
+        interval runs as configured (its own compiled chunks, the compiled dopri5 interval's one
+        graph, or eagerly) between the step's graphs."""
         c = self.config
         if c.method == "rk4":
             return integrate_rk4(self.rhs, x, w, self.duration, event=self.event, substeps=c.substeps,
                                  chunk=c.chunk, chunk_fn=self._step, refine_fn=self._refine, columns=True,
                                  lyapunov=self.lyapunov, slack=self.slack or 0.0)
-        return integrate_dopri5(self.rhs, x, w, self.duration, event=self.event, rtol=c.rtol,
-                                atol=c.atol, advance_fn=self._step, start_fn=self._start,
-                                lyapunov=self.lyapunov, slack=self.slack or 0.0)
+        try:
+            return integrate_dopri5(self.rhs, x, w, self.duration, event=self.event, rtol=c.rtol, atol=c.atol,
+                                    interval_fn=self._step, lyapunov=self.lyapunov, slack=self.slack or 0.0)
+        except (torch._dynamo.exc.TorchDynamoException, torch._dynamo.exc.FailOnRecompileLimitHit) as err:
+            if self._step is self._eager_interval:
+                raise
+            # e.g. a vector field torch.compile cannot capture whole (a graph break in the system's
+            # code cannot sit inside the attempts' loop): the same definition, eagerly, from now on
+            # (a real error in the system's code is raised again by the eager run)
+            reason = (str(err).strip().splitlines() or [type(err).__name__])[0]
+            log.warning("integrator: the torch dopri5 interval could not be compiled (%s: %s); running it eagerly",
+                        type(err).__name__, reason)
+            self._step, self.backend = self._eager_interval, "eager-dopri5"
+            return self._torch_interval(x, w)

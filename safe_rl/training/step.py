@@ -13,7 +13,8 @@ a pure function of tensors, partial resets included. With ``compile=True`` it ru
 ``torch.compile``: with a native interval (RK4 or Dormand-Prince) as one graph (the interval is
 the custom operator ``safe_rl::native_interval`` inside it); with a torch interval (RK4 or
 dopri5, for a system written only in torch) as two graphs, before and after the interval,
-which runs as its integrator is configured (compiled RK4 chunks or eagerly).
+which runs as its integrator is configured (compiled RK4 chunks, the compiled Dormand–Prince
+interval's one graph, or eagerly).
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ from typing import NamedTuple
 
 import torch
 
+from safe_rl.compile_options import host_wrapper_options
 from safe_rl.envs.tensor_step import ConstrainedStep
 from safe_rl.integration.masks import any_lane
 from safe_rl.training.agents import Agent
@@ -36,7 +38,8 @@ log = logging.getLogger(__name__)
 
 #: inductor options of the compiled step: a buffer read more than once (the features ``φ``) is
 #: computed once rather than inlined into each reader, and the fixed shapes are not re-asserted
-#: on every call (each measurably cheaper: ``python benchmarks/step_breakdown.py``)
+#: on every call (each measurably cheaper: ``python benchmarks/step_breakdown.py``); with the
+#: device's own (:func:`~safe_rl.compile_options.host_wrapper_options`)
 COMPILE_OPTIONS = {"realize_reads_threshold": 1, "size_asserts": False}
 
 #: the running totals of each lane's current trial, as the columns of ``LaneState.acc``
@@ -79,7 +82,7 @@ _TENSOR_GUARDS = functools.partial(torch.compiler.keep_tensor_guards_unsafe, kee
 _COMPILED: dict[str, object] = {}
 
 
-def _compiled_step(key: str, fullgraph: bool):
+def _compiled_step(key: str, fullgraph: bool, device):
     """``torch.compile`` of :meth:`TrainingStep._step`, one per ``key``, with tensor guards only.
 
     Dynamo keys its cache on the code object; each ``key`` gets a private copy of the code, so
@@ -99,8 +102,8 @@ def _compiled_step(key: str, fullgraph: bool):
         fn = TrainingStep._step
         private = types.FunctionType(fn.__code__.replace(), fn.__globals__, fn.__name__, fn.__defaults__,
                                      fn.__closure__)
-        _COMPILED[key] = torch.compile(private, fullgraph=fullgraph, recompile_limit=64,
-                                       options={"guard_filter_fn": _TENSOR_GUARDS, **COMPILE_OPTIONS})
+        options = {"guard_filter_fn": _TENSOR_GUARDS, **COMPILE_OPTIONS, **host_wrapper_options(device)}
+        _COMPILED[key] = torch.compile(private, fullgraph=fullgraph, recompile_limit=64, options=options)
     return _COMPILED[key]
 
 
@@ -151,7 +154,7 @@ class TrainingStep:
                         dataclasses.asdict(integrator.config),
                         integrator.backend, getattr(integrator.native, "handle", None), str(self.device),
                         self.trials, tuple(agent.block_sizes)))
-            self._fn = functools.partial(_compiled_step(key, fullgraph=whole), self)
+            self._fn = functools.partial(_compiled_step(key, fullgraph=whole, device=self.device), self)
             log.info("training step: compiled, %s (%s interval)", "one graph" if whole else
                      "two graphs around the interval", integrator.backend)
         else:
