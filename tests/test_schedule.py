@@ -59,7 +59,7 @@ def test_without_sharing_every_experiment_runs_alone():
 
 
 def test_work_done_alongside_makes_the_plan_with_less_work_in_all_win():
-    """The reference rows take a core of the groups' (the first that frees): counted, the plan whose
+    """The reference rows take cores of the groups' (as they free): counted, the plan whose
     groups need less work in all is chosen although its longest worker has more to do."""
     from safe_rl.execution.schedule import start_order
     from safe_rl.reproduction.reproduce import REFERENCE_ROWS_SHARE

@@ -289,8 +289,32 @@ def test_run_groups_does_the_work_alongside_even_with_nothing_to_train():
     from safe_rl.execution.engine import run_groups
 
     calls = []
-    assert run_groups([], [], progress=False, alongside=lambda: calls.append(1)) == []
-    assert calls == [1]
+    assert run_groups([], [], progress=False, alongside=[lambda: calls.append(1), lambda: calls.append(2)]) == []
+    assert calls == [1, 2]  # in their order
+
+    def fails():
+        raise KeyError("extremal scan")
+
+    with pytest.raises(KeyError, match="extremal scan"):  # raised, and the job after it does not run
+        run_groups([], [], progress=False, alongside=[fails, lambda: calls.append(3)])
+    assert calls == [1, 2]
+
+
+def test_side_jobs_take_a_core_first_once_the_longest_groups_run_then_only_when_no_group_waits():
+    """The placement of the reproduction's reference rows (Table 1 on two cores: SARSA 1 + 2 and
+    CACLA start; CACLA's core goes to the extremal scan, SARSA 3 + 4 waits for the next core; the
+    rest of the rows wait until no group does)."""
+    from safe_rl.execution.engine import side_job_may_start
+
+    def may(first, free, started, groups=3, cores=2):
+        return side_job_may_start(first=first, free=free, started=started, groups=groups, cores=cores)
+
+    assert not may(True, free=1, started=1)  # the longest groups are not all running yet
+    assert may(True, free=1, started=2)  # the first core free once they run
+    assert not may(True, free=0, started=2) and not may(False, free=0, started=3)  # no core free
+    assert not may(False, free=1, started=2)  # a group waits: it takes the core
+    assert may(False, free=1, started=3)
+    assert may(True, free=2, started=0, groups=0)  # nothing to train
 
 
 def _dies_in_a_worker(driver_pid: int, **params):

@@ -198,19 +198,21 @@ def _cluster_cpus() -> float:
 def run_groups(groups: Sequence[Sequence[ExperimentConfig]], checkpoints: Sequence[Path], *,
                resume: bool = False, device: str = "cpu", progress: bool = True, address: str | None = None,
                cpus: int | None = None, on_result: Callable[[list[MemberResult]], None] | None = None,
-               alongside: Callable[[], object] | None = None, retries: int = RETRIES,
+               alongside: Sequence[Callable[[], object]] = (), retries: int = RETRIES,
                node_wait: float = NODE_WAIT_SECONDS, storage: Storage | None = None) -> list[MemberResult]:
     """Train every group as a Ray task, in the order given (:func:`~safe_rl.execution.schedule.start_order`).
 
     ``checkpoints[i]`` is group ``i``'s checkpoint file. ``on_result`` is called in this
     process with each group's results as soon as the group finishes (e.g. to write its records:
     a later ``--resume`` then need not redo it). ``alongside`` is this process's own work (the
-    reproduction's reference rows), run once in a thread: on local Ray it takes a core like a
-    group (the first one free once the longest groups run; the groups not yet started wait
-    for the next) and one torch thread, since a third process on busy cores slows every one
-    of them; with a cluster at ``address`` it runs at once (and with no group, after none).
-    Its error, if any, is raised here after the groups. A failing group cancels the others and
-    its error is raised here as the original exception.
+    reproduction's reference rows): jobs run one after another in a thread. On local Ray each
+    takes a core like a group, with one torch thread, since a third process on busy cores slows
+    every one of them (:func:`side_job_may_start`: the first job the first core free once the
+    longest groups run, the groups not yet started waiting for the next; each later job a core
+    that frees when no group waits for one). With a cluster at ``address`` they run at once (and
+    with no group, after none). A job's error is raised here after the groups, and the jobs after
+    it do not run. A failing group
+    cancels the others and its error is raised here as the original exception.
 
     A group whose node or worker process dies is started again up to ``retries`` times, from its
     checkpoint. :class:`ClusterError` (naming the unfinished groups) ends the run when that is
@@ -234,15 +236,25 @@ def run_groups(groups: Sequence[Sequence[ExperimentConfig]], checkpoints: Sequen
     bars = _Bars() if progress else None
     results: list[MemberResult] = []
     local = not address
-    side = _Alongside(alongside, one_thread=False) if alongside is not None and not local else None
+    jobs = list(alongside)
+    side: _Alongside | None = None  # the side job running, if any
+    finished_side: list[_Alongside] = []
+    if jobs and not local:
+        side, jobs = _Alongside(_one_after_another(jobs), one_thread=False), []
     no_cpu_since: float | None = None
     try:
-        while queue or pending or (side is not None and side.running):
-            busy = len(pending) + (side is not None and side.running)
-            started = len(groups) - len(queue)
-            if (local and alongside is not None and side is None and busy < cores
-                    and started >= min(cores, len(groups))):  # the first core free after the longest groups
-                side = _Alongside(alongside, one_thread=True)
+        while queue or pending or side is not None:
+            if side is not None and not side.running:
+                finished_side.append(side)
+                side = None
+                if finished_side[-1].error is not None:
+                    jobs = []  # a later job reads what the failed one would have found
+            busy = len(pending) + (side is not None)
+            if (local and jobs and side is None
+                    and side_job_may_start(first=len(finished_side) == 0, free=cores - busy,
+                                           started=len(groups) - len(queue), groups=len(groups),
+                                           cores=cores)):
+                side = _Alongside(jobs.pop(0), one_thread=True)
                 busy += 1
             while queue and (not local or busy < cores):
                 g, ckpt = queue.pop(0)
@@ -250,7 +262,8 @@ def run_groups(groups: Sequence[Sequence[ExperimentConfig]], checkpoints: Sequen
                 pending[remote.remote(list(g), path, resume, device, coordinator, driver_path, systems, uri)] = g
                 busy += 1
             if not pending:  # only this process's own work is left
-                side.wait(PROGRESS_SECONDS)
+                if side is not None:
+                    side.wait(PROGRESS_SECONDS)
                 continue
             done, _ = ray.wait(list(pending), num_returns=1, timeout=PROGRESS_SECONDS)
             for ref in done:
@@ -290,11 +303,40 @@ def run_groups(groups: Sequence[Sequence[ExperimentConfig]], checkpoints: Sequen
     finally:
         if bars is not None:
             bars.close()
-    if side is None and alongside is not None:  # nothing was left to train beside it
-        side = _Alongside(alongside, one_thread=False)
-    if side is not None:
-        side.join()
+    if jobs:  # nothing was left to train beside them
+        finished_side.append(_Alongside(_one_after_another(jobs), one_thread=False))
+    for job in finished_side:
+        job.join()  # (the first failed job raises; the later ones did not run)
     return results
+
+
+def side_job_may_start(*, first: bool, free: int, started: int, groups: int, cores: int) -> bool:
+    """Whether this process's next side job may take a free core now: the first one once the
+    longest groups run (one started per core, or every group), before any group still waiting;
+    a later one only when no group waits (``started == groups``), so that the side work does
+    not hold back a group it could run beside.
+
+    Examples:
+        >>> side_job_may_start(first=True, free=1, started=2, groups=3, cores=2)  # CACLA's core freed
+        True
+        >>> side_job_may_start(first=False, free=1, started=2, groups=3, cores=2)  # a group waits
+        False
+        >>> side_job_may_start(first=False, free=1, started=3, groups=3, cores=2)
+        True
+    """
+    if free < 1:
+        return False
+    if first:
+        return started >= min(cores, groups)
+    return started >= groups
+
+
+def _one_after_another(jobs: Sequence[Callable[[], object]]) -> Callable[[], None]:
+    """One callable that runs ``jobs`` in order."""
+    def run() -> None:
+        for job in jobs:
+            job()
+    return run
 
 
 def _unfinished(reason: str, pending: dict, queue: list) -> str:

@@ -6,7 +6,7 @@ import logging
 import os
 import time
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Sequence
 
 from safe_rl.execution.engine import MemberResult, run_groups
 from safe_rl.execution.faults import NODE_WAIT_SECONDS
@@ -55,13 +55,13 @@ def timing(r: MemberResult) -> dict:
 def train_planned(configs: list[ExperimentConfig], storage: Storage, *, workers: int | None, resume: bool,
                   device: str, progress: bool, address: str | None, share_lanes: bool = True,
                   on_result: Callable[[list[MemberResult]], None] | None = None,
-                  alongside: Callable[[], object] | None = None, alongside_share: float = 0.0,
+                  alongside: Sequence[Callable[[], object]] = (), alongside_share: float = 0.0,
                   node_wait: float = NODE_WAIT_SECONDS) -> list[MemberResult]:
     """Group ``configs`` by :func:`~safe_rl.execution.schedule.plan` for ``workers`` cores
     and train the groups as Ray tasks, in :func:`~safe_rl.execution.schedule.start_order` (longest
     first, a step layout seen before behind the new ones), each checkpointing in ``storage``."""
     schedule = plan(configs, workers or len(configs), share_lanes=share_lanes,
-                    alongside=alongside_share if alongside is not None and not address else 0.0)
+                    alongside=alongside_share if alongside and not address else 0.0)
     groups = start_order([g for w in schedule for g in w])
     log.info("groups: %s", ", ".join(group_name(g) for g in groups))
     checkpoints = [experiment_paths(storage.local, group_name(g))[1] for g in groups]
@@ -73,7 +73,7 @@ def train_planned(configs: list[ExperimentConfig], storage: Storage, *, workers:
 def run_suite(configs: list[ExperimentConfig], out: str | Path | Storage, *, resume: bool = False,
               workers: int | None = None, device: str = "cpu", progress: bool = True,
               share_lanes: bool = True, address: str | None = None,
-              alongside: Callable[[], object] | None = None, alongside_share: float = 0.0,
+              alongside: Sequence[Callable[[], object]] = (), alongside_share: float = 0.0,
               node_wait: float = NODE_WAIT_SECONDS) -> list[dict]:
     """Run every experiment as Ray tasks (one core each); write records; return timings.
 
@@ -84,9 +84,9 @@ def run_suite(configs: list[ExperimentConfig], out: str | Path | Storage, *, res
     alone), for the smallest predicted wall time on ``workers`` cores (default: this machine's,
     or the cluster's at ``address``); the groups go to Ray in
     :func:`~safe_rl.execution.schedule.start_order`.
-    ``share_lanes=False`` runs every experiment in its own env. ``alongside`` is called
-    once in this process while the experiments train (see :func:`~safe_rl.execution.engine.run_groups`);
-    ``alongside_share`` is its cost as a fraction of the training's, which the schedule counts.
+    ``share_lanes=False`` runs every experiment in its own env. ``alongside`` are jobs called
+    once each in this process while the experiments train (see :func:`~safe_rl.execution.engine.run_groups`);
+    ``alongside_share`` is their cost as a fraction of the training's, which the schedule counts.
     """
     storage = Storage.of(out)
     if address is None:

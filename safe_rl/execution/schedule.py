@@ -92,7 +92,8 @@ def plan(configs: list[ExperimentConfig], workers: int, *, share_lanes: bool = T
     groups are assigned longest first to the least-loaded worker.
 
     ``alongside`` is work done beside the groups on the same cores (the reproduction's reference
-    rows, which the engine runs on the first core that frees), as a fraction of the groups' whole cost. The
+    rows, which the engine runs on cores as they free: :func:`~safe_rl.execution.engine.side_job_may_start`),
+    as a fraction of the groups' whole cost. The
     predicted makespan is then the larger of the longest worker's load and the whole work,
     groups and ``alongside``, over the workers: a plan that needs less work in all may finish
     first although one of its workers has more to do.

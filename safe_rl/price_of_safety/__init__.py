@@ -3,7 +3,8 @@
 What it owns:
 
 * :mod:`~safe_rl.price_of_safety.table` — the rows of ``safe-rl bound`` and of Table 1's last
-  rows (:func:`price_of_safety`), each under a time budget, cached;
+  rows (:func:`price_of_safety`; :class:`PriceOfSafety` the same in stages), each under a
+  time budget, cached;
 * :mod:`~safe_rl.price_of_safety.bounds` — closed forms (the energy bound, the double
   integrator's minimum time) and the best constant parameter;
 * :mod:`~safe_rl.price_of_safety.extremals` — the global time optimum by a scan of Pontryagin
@@ -16,6 +17,6 @@ What it owns:
   they executed.
 """
 
-from safe_rl.price_of_safety.table import price_of_safety
+from safe_rl.price_of_safety.table import PriceOfSafety, price_of_safety
 
-__all__ = ["price_of_safety"]
+__all__ = ["PriceOfSafety", "price_of_safety"]

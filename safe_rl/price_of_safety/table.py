@@ -224,26 +224,73 @@ def price_of_safety(system_name: str, *, grid: int = 16, integrator: IntegratorC
             for the package's own). Enforced in the main thread (see :func:`time_budget`).
         progress: called with a short message before and after each row.
     """
-    from safe_rl.systems.registry import make_system
+    table = PriceOfSafety(system_name, grid=grid, integrator=integrator, device=device, shooting=shooting,
+                          intervals=intervals, directions=directions, family_values=family_values,
+                          time_optimal=time_optimal, cache=cache, budget=budget, progress=progress,
+                          **system_kwargs)
+    for stage in table.stages():
+        stage()
+    return table.rows
 
-    say = progress or (lambda _msg: None)
-    sys_ = make_system(system_name, **system_kwargs)
-    builtin = is_builtin(sys_)
-    if budget == "auto":
-        budget = None if builtin else USER_SYSTEM_BUDGET
-    if budget is not None and not (isinstance(budget, (int, float)) and 0 < budget < math.inf):
-        raise ValueError(f"budget must be a number of seconds > 0 or None, got {budget!r}")
-    integrator = integrator or default_integrator(sys_)
-    store = ResultCache("bounds")
-    rows = time_optimal_bounds(sys_)
 
-    def run(compute: Callable):
-        with time_budget(budget):
+class PriceOfSafety:
+    """The rows of :func:`price_of_safety` (the same arguments), computed in stages.
+
+    :meth:`stages` are callables to run in their order, each adding its rows to :attr:`rows`
+    (the best constant parameter, which the others start from; the extremal scan; its
+    multiple-shooting cross-check and the zero-order-hold optimum; the safe family's rollout):
+    work that shares cores with something else (``safe-rl reproduce``) can run them at
+    different times. :func:`price_of_safety` runs them one after the other.
+
+    Examples:
+        >>> table = PriceOfSafety("pendulum")
+        >>> [stage.__name__ for stage in table.stages()]  # (running them: the module's example)
+        ['best_constant', 'extremal_scan', 'cross_checks', 'safe_family']
+        >>> [r.key for r in table.rows]  # the closed-form rows, before any stage has run
+        ['energy_lower_bound']
+    """
+
+    def __init__(self, system_name: str, *, grid: int = 16, integrator: IntegratorConfig | None = None,
+                 device: str = "cpu", shooting: bool | None = None, intervals: int | None = None,
+                 directions: int | None = None, family_values: int = 17, time_optimal: bool = True,
+                 cache: bool = True, budget: float | None | str = "auto",
+                 progress: Callable[[str], None] | None = None, **system_kwargs) -> None:
+        from safe_rl.systems.registry import make_system
+
+        self.say = progress or (lambda _msg: None)
+        self.system_name, self.system_kwargs = system_name, system_kwargs
+        self.system = make_system(system_name, **system_kwargs)
+        self.builtin = is_builtin(self.system)
+        if budget == "auto":
+            budget = None if self.builtin else USER_SYSTEM_BUDGET
+        if budget is not None and not (isinstance(budget, (int, float)) and 0 < budget < math.inf):
+            raise ValueError(f"budget must be a number of seconds > 0 or None, got {budget!r}")
+        self.budget = budget
+        self.grid, self.device, self.shooting, self.intervals = grid, device, shooting, intervals
+        self.directions, self.family_values, self.time_optimal, self.cache = (directions, family_values,
+                                                                              time_optimal, cache)
+        self.integrator = integrator or default_integrator(self.system)
+        self.store = ResultCache("bounds")
+        #: the rows computed so far, in the table's order
+        self.rows: list[Bound] = time_optimal_bounds(self.system)
+        self.w = math.nan  # the best constant parameter (NaN until found, or where its row failed)
+        self._t_const = math.inf  # its end-time (inf until found: the extremal scan's horizon falls back)
+        self.extremal: dict | None = None  # the extremal scan's result, once computed
+
+    def stages(self) -> list[Callable[[], None]]:
+        """The computations, to be run once each, in this order (each later one reads what the
+        earlier found)."""
+        return [self.best_constant, self.extremal_scan, self.cross_checks, self.safe_family]
+
+    # ---- helpers -----------------------------------------------------------------------------------
+    def _run(self, compute: Callable):
+        with time_budget(self.budget):
             return compute()
 
-    def row(stage: str, label: str, key: str, compute: Callable[[], Bound | tuple]):
+    def _row(self, stage: str, label: str, key: str, compute: Callable[[], Bound | tuple]):
         """``compute()`` within the budget; a ``failed`` row ``label`` instead if it runs out or raises."""
-        say(f"{stage} ..." + ("" if budget is None else f" (budget {budget:g} s)"))
+        budget = self.budget
+        self.say(f"{stage} ..." + ("" if budget is None else f" (budget {budget:g} s)"))
         start = time.perf_counter()
         try:
             out = compute()
@@ -253,42 +300,65 @@ def price_of_safety(system_name: str, *, grid: int = 16, integrator: IntegratorC
         except Exception as err:  # noqa: BLE001  (one row's failure is that row's, said in one line)
             out = Bound(label, math.nan, "failed", _one_line(f"{type(err).__name__}: {err}"), key)
         first = out[0] if isinstance(out, tuple) else out
-        say(f"{stage}: {first.kind} in {time.perf_counter() - start:.1f} s")
+        self.say(f"{stage}: {first.kind} in {time.perf_counter() - start:.1f} s")
         return out
 
-    def best_constant() -> tuple[Bound, float]:
-        w, t = run(lambda: best_constant_parameter(system_name, grid=grid, integrator=integrator, device=device,
-                                                   **system_kwargs))
-        return Bound(f"best constant parameter of the safe family (w = {w:.4g})", t, "achieved",
-                     f"grid of {grid} over [{sys_.param_low:.4g}, {sys_.param_high:.4g}], refined", "best_constant"), w
+    # ---- the stages --------------------------------------------------------------------------------
+    def best_constant(self) -> None:
+        """The best constant parameter of the safe family (the start of every later stage)."""
+        sys_, grid = self.system, self.grid
 
-    const = row("best constant parameter", "best constant parameter of the safe family", "best_constant",
-                best_constant)
-    const, w = const if isinstance(const, tuple) else (const, math.nan)  # w: NaN where the row failed
-    rows.append(const)
-    t = const.end_time if math.isfinite(w) else math.inf
-    if time_optimal and sys_.control_dim == 1:
-        n_dirs = directions or (20000 if sys_.state_dim == 2 else 4096)
+        def compute() -> tuple[Bound, float]:
+            w, t = self._run(lambda: best_constant_parameter(self.system_name, grid=grid, integrator=self.integrator,
+                                                             device=self.device, **self.system_kwargs))
+            return Bound(f"best constant parameter of the safe family (w = {w:.4g})", t, "achieved",
+                         f"grid of {grid} over [{sys_.param_low:.4g}, {sys_.param_high:.4g}], refined",
+                         "best_constant"), w
+
+        const = self._row("best constant parameter", "best constant parameter of the safe family", "best_constant",
+                          compute)
+        const, self.w = const if isinstance(const, tuple) else (const, math.nan)  # NaN where the row failed
+        self.rows.append(const)
+        self._t_const = const.end_time if math.isfinite(self.w) else math.inf
+
+    def extremal_scan(self) -> None:
+        """The global time-optimal swing-up by the extremal scan (one control input)."""
+        sys_ = self.system
+        if not (self.time_optimal and sys_.control_dim == 1):
+            return
+        n_dirs = self.directions or (20000 if sys_.state_dim == 2 else 4096)
+        t = self._t_const
         horizon = (t if math.isfinite(t) else sys_.max_steps * sys_.decision_interval) + 1.0
-        scan = row(f"time-optimal: extremal scan ({n_dirs} directions)", EXTREMAL_LABEL, "time_optimal",
-                   lambda: _extremal_row(sys_, store, cache, run, round(horizon, 6), n_dirs))
-        row_, extremal = scan if isinstance(scan, tuple) else (scan, None)
-        rows.append(row_)
-        wanted = shooting if shooting is not None else (builtin and sys_.state_dim == 2)
+        scan = self._row(f"time-optimal: extremal scan ({n_dirs} directions)", EXTREMAL_LABEL, "time_optimal",
+                         lambda: _extremal_row(sys_, self.store, self.cache, self._run, round(horizon, 6), n_dirs))
+        row_, self.extremal = scan if isinstance(scan, tuple) else (scan, None)
+        self.rows.append(row_)
+
+    def cross_checks(self) -> None:
+        """The extremal scan's multiple-shooting cross-check and the zero-order-hold optimum."""
+        sys_, extremal, w = self.system, self.extremal, self.w
+        if not (self.time_optimal and sys_.control_dim == 1):
+            return
+        wanted = self.shooting if self.shooting is not None else (self.builtin and sys_.state_dim == 2)
         if extremal is not None and math.isfinite(extremal["end_time"]) and wanted:
-            rows.append(row("time-optimal: multiple-shooting cross-check", SHOOTING_LABEL,
-                            "time_optimal_cross_check",
-                            lambda: _cross_check_row(sys_, store, cache, run, extremal, w, intervals))
-                        if math.isfinite(w) else Bound(SHOOTING_LABEL, math.nan, "failed", "needs the best constant "
-                                                       "parameter (a start of the solve), whose row failed",
-                                                       "time_optimal_cross_check"))
-            rows.append(row("time-optimal with the torque held per decision", _hold_label(sys_), "zero_order_hold",
-                            lambda: _hold_row(sys_, store, cache, run, extremal)))
-        elif not wanted and shooting is None and not builtin and sys_.state_dim == 2:
-            say("time-optimal: multiple shooting skipped for a system outside the package (--cross-check runs it)")
-            rows.append(Bound(f"{SHOOTING_LABEL} (and the torque held per decision)", math.nan, "skipped",
-                              "not run by default for a system outside the package (minutes on some systems); "
-                              "safe-rl bound --cross-check runs it", "time_optimal_cross_check"))
-    rows.append(row("best policy of the safe family (rollout)", FAMILY_LABEL, "safe_family",
-                    lambda: _family_row(sys_, store, cache, run, integrator, w, family_values)))
-    return rows
+            self.rows.append(self._row("time-optimal: multiple-shooting cross-check", SHOOTING_LABEL,
+                                       "time_optimal_cross_check",
+                                       lambda: _cross_check_row(sys_, self.store, self.cache, self._run, extremal, w,
+                                                                self.intervals))
+                             if math.isfinite(w) else Bound(SHOOTING_LABEL, math.nan, "failed", "needs the best "
+                                                            "constant parameter (a start of the solve), whose row "
+                                                            "failed", "time_optimal_cross_check"))
+            self.rows.append(self._row("time-optimal with the torque held per decision", _hold_label(sys_),
+                                       "zero_order_hold",
+                                       lambda: _hold_row(sys_, self.store, self.cache, self._run, extremal)))
+        elif not wanted and self.shooting is None and not self.builtin and sys_.state_dim == 2:
+            self.say("time-optimal: multiple shooting skipped for a system outside the package (--cross-check runs it)")
+            self.rows.append(Bound(f"{SHOOTING_LABEL} (and the torque held per decision)", math.nan, "skipped",
+                                   "not run by default for a system outside the package (minutes on some systems); "
+                                   "safe-rl bound --cross-check runs it", "time_optimal_cross_check"))
+
+    def safe_family(self) -> None:
+        """The best state-dependent policy of the safe family, by rollout."""
+        self.rows.append(self._row("best policy of the safe family (rollout)", FAMILY_LABEL, "safe_family",
+                                   lambda: _family_row(self.system, self.store, self.cache, self._run,
+                                                       self.integrator, self.w, self.family_values)))

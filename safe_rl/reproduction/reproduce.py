@@ -20,7 +20,7 @@ log = logging.getLogger(__name__)
 #: what the reference rows cost beside Table 1's training, as a fraction of it: the
 #: ``reference_rows_seconds`` of ``timings.json`` over the sum of its groups' seconds, from
 #: ``bash scripts/main.sh`` with empty caches (the schedule counts this work, which shares the cores)
-REFERENCE_ROWS_SHARE = 0.17
+REFERENCE_ROWS_SHARE = 0.16
 
 
 def reproduce(suite_path: str | Path, out_dir: str | Path | Storage, *, quick: bool = False, resume: bool = False,
@@ -47,21 +47,15 @@ def reproduce(suite_path: str | Path, out_dir: str | Path | Storage, *, quick: b
     out_dir = storage.local
     earlier = _earlier_train_seconds(out_dir) if resume else 0.0
     start = time.perf_counter()
-    reference: dict = {}  # the constant-w rows and the bounds: they do not depend on training
-
-    def reference_rows() -> None:
-        t0 = time.perf_counter()
-        reference["baselines"], reference["bounds"] = _reference_rows(suite, configs, quick)
-        reference["seconds"] = time.perf_counter() - t0
-
-    # computed while the experiments train (or after the suite, if there was nothing to train)
+    # the constant-w rows and the bounds (they do not depend on training): computed while the
+    # experiments train, in two jobs the engine places on cores as they free (or after the suite,
+    # if there was nothing to train)
+    reference = ReferenceRows(suite, configs, quick)
     timings = run_suite(configs, storage, resume=resume, workers=workers, progress=progress, device=device,
-                        address=address, alongside=reference_rows, alongside_share=REFERENCE_ROWS_SHARE,
+                        address=address, alongside=reference.jobs(), alongside_share=REFERENCE_ROWS_SHARE,
                         node_wait=node_wait)
     train_seconds = time.perf_counter() - start
-    if not reference:
-        reference_rows()
-    baselines, bounds = reference["baselines"], reference["bounds"]
+    baselines, bounds = reference.baselines, reference.bounds()
     records = load_records(out_dir, configs)
     rows = table_rows(configs, records)
     unit = make_system(configs[0].system, **configs[0].system_params).param_unit
@@ -69,32 +63,58 @@ def reproduce(suite_path: str | Path, out_dir: str | Path | Storage, *, quick: b
     write_figures(configs, records, out_dir, unit)
     # a resumed suite reports the training time of all its sessions, not only of the last one
     summary = {"train_seconds": earlier + train_seconds, "train_seconds_this_call": train_seconds,
-               "total_seconds": time.perf_counter() - start, "reference_rows_seconds": reference["seconds"],
+               "total_seconds": time.perf_counter() - start, "reference_rows_seconds": reference.seconds,
                "experiments": timings, "rows": rows, "baselines": baselines, "bounds": bounds}
     (out_dir / "timings.json").write_text(json.dumps(summary, indent=2, default=str))
     storage.push_all()
     return summary
 
 
-def _reference_rows(suite, configs, quick: bool = False) -> tuple[list, list]:
-    """The constant-controller rows and the price-of-safety rows of the suite's system.
+class ReferenceRows:
+    """The constant-controller rows and the price-of-safety rows of the suite's system, as jobs.
 
-    ``quick`` leaves out the time-optimal rows (a minute of work the first time) and uses a
-    cheaper rollout: figures for a smoke run, not for citing.
+    :meth:`jobs` are two callables to run in order: the extremal scan (with the best constant
+    parameter it starts from), then everything else (its cross-checks, the safe family's
+    rollout, the constant-controller rows). Between them a core can go to a group waiting to
+    train. ``quick`` leaves out the time-optimal rows (a minute of work the first time) and uses
+    a cheaper rollout: figures for a smoke run, not for citing.
     """
-    from safe_rl.evaluation import rollout_constant
-    from safe_rl.price_of_safety import price_of_safety
 
-    system = configs[0].system
-    sys_ = make_system(system, **configs[0].system_params)
-    unit = sys_.param_unit
-    baselines = []
-    for frac in suite.baselines:
-        s = rollout_constant(system, frac * unit)
-        baselines.append((f"constant w = {frac:g}·u_max", s.end_time))
-    cheap = {"time_optimal": False, "family_values": 5} if quick else {}
-    rows = price_of_safety(system, **cheap, **configs[0].system_params)
-    return baselines, [(f"{b.label} ({b.kind})", b.end_time) for b in rows if b.key != "best_constant"]
+    def __init__(self, suite, configs, quick: bool = False) -> None:
+        from safe_rl.price_of_safety import PriceOfSafety
+
+        self.suite, self.system, self.params = suite, configs[0].system, configs[0].system_params
+        cheap = {"time_optimal": False, "family_values": 5} if quick else {}
+        self.table = PriceOfSafety(self.system, **cheap, **self.params)
+        self.baselines: list[tuple[str, float]] = []
+        self.seconds = 0.0  # the jobs' time, summed
+
+    def jobs(self) -> list:
+        """``[extremal scan, the rest]``: each a callable (run them in this order)."""
+        def first() -> None:
+            self._timed(self.table.best_constant, self.table.extremal_scan)
+
+        def rest() -> None:
+            self._timed(self.table.cross_checks, self.table.safe_family, self._constant_rows)
+
+        return [first, rest]
+
+    def bounds(self) -> list[tuple[str, float]]:
+        """The price-of-safety rows as ``(label (kind), end-time)``, once the jobs have run."""
+        return [(f"{b.label} ({b.kind})", b.end_time) for b in self.table.rows if b.key != "best_constant"]
+
+    def _constant_rows(self) -> None:
+        from safe_rl.evaluation import rollout_constant
+
+        unit = make_system(self.system, **self.params).param_unit
+        self.baselines = [(f"constant w = {frac:g}·u_max", rollout_constant(self.system, frac * unit).end_time)
+                          for frac in self.suite.baselines]
+
+    def _timed(self, *parts) -> None:
+        t0 = time.perf_counter()
+        for part in parts:
+            part()
+        self.seconds += time.perf_counter() - t0
 
 
 def _earlier_train_seconds(out_dir: Path) -> float:
