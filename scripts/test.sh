@@ -15,4 +15,4 @@ elif [ "${1:-}" = "--long" ]; then
     shift
     marker=(--long)
 fi
-exec .venv/bin/python -m pytest -q -n "${SAFE_RL_TEST_WORKERS:-2}" "${marker[@]}" "$@"
+exec .venv/bin/python -m pytest -q -n "${SAFE_RL_TEST_WORKERS:-2}" --dist worksteal "${marker[@]}" "$@"

@@ -22,7 +22,9 @@ from safe_rl.integration.integrator import IntegratorConfig
 
 SYSTEMS = ["pendulum", "double_integrator", "cart_pole"]
 ADVERSARIES = ["nan", "inf", "huge", "subnormal", "alternating", "uniform"]
-CASES = [pytest.param(system, mode, start, id=f"{system}-{mode}-{start}")
+CASES = [pytest.param(system, mode, start, id=f"{system}-{mode}-{start}",
+                      # (the cart-pole's torque cases integrate eagerly for a while: in the full suite)
+                      marks=[pytest.mark.slow] if (system, mode) == ("cart_pole", "torque") else [])
          for system in SYSTEMS for mode in ("parameter", "torque") for start in ("start", "level_set")]
 
 

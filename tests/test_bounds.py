@@ -45,6 +45,7 @@ def test_pendulum_lower_bound_is_below_everything_achieved():
     assert lb < rollout_constant("pendulum", 0.225).end_time
 
 
+@pytest.mark.slow
 def test_constant_parameters_as_lanes_match_single_rollouts():
     values = [0.0, 0.31, 0.5]
     batched = constant_parameter_end_times("double_integrator", values)

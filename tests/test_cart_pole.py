@@ -118,6 +118,7 @@ def test_impossible_parameters_are_refused(field, value, match):
         CartPole(**{field: value})
 
 
+@pytest.mark.slow
 def test_smaller_gains_swing_the_cart_wider():
     wide = rollout_constant("cart_pole", 0.1, integrator=RK4)
     narrow = rollout_constant("cart_pole", 4.0, integrator=RK4)

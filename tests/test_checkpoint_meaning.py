@@ -244,7 +244,8 @@ def test_a_refused_stream_state_leaves_the_stream_as_it_was():
 
 @pytest.mark.slow
 @pytest.mark.parametrize("config,compiled", [pytest.param("cacla", True, marks=pytest.mark.long),
-                                             ("double_integrator", False), ("cart_pole", False)])
+                                             ("double_integrator", False),
+                                             pytest.param("cart_pole", False, marks=pytest.mark.long)])
 def test_checkpoints_of_other_systems_and_of_a_compiled_step_load(tmp_path, config, compiled):
     """No refusal where the numbers come from a compiled graph (the action and features within
     rounding of the eager ones) or from another system (its certified set, its decision interval)."""

@@ -63,6 +63,7 @@ def test_evaluate_json_matches_scipy(capsys):
     assert out["min_lyapunov"] <= 1e-3
 
 
+@pytest.mark.slow
 def test_evaluate_text_and_plot(tmp_path, capsys):
     png = tmp_path / "rollout.png"
     assert main(["evaluate", "--w", "1e9", "--plot", str(png), "--integrator", "rk4"]) == 0

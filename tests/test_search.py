@@ -174,7 +174,7 @@ def _reports(tune_dir: Path, trial: str) -> int:
         return sum(1 for _ in csv.DictReader(fh))
 
 
-@pytest.mark.slow
+@pytest.mark.long  # (a Tune run: with the long checks, which CI runs)
 def test_optuna_asha_search_trains_what_train_does(tmp_path, capsys):
     """Into a file:// URI, one sample at a time (then seeded TPE and ASHA decide the same on every run)."""
     path = _write(tmp_path, GOOD)
@@ -209,7 +209,7 @@ def test_optuna_asha_search_trains_what_train_does(tmp_path, capsys):
     assert json.loads((out / "search.json").read_text())["digest"] == spec.digest
 
 
-@pytest.mark.long  # (a Tune run of its own: the Optuna + ASHA search is the full suite's)
+@pytest.mark.long  # (a Tune run of its own)
 def test_random_search_without_scheduler_trains_every_sample(tmp_path):
     from safe_rl.sweeps import run_search
 

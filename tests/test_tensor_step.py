@@ -89,8 +89,9 @@ def _cfg(algorithm: str, system: str = "pendulum") -> ExperimentConfig:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("algorithm, system", [("sarsa", "pendulum"), ("cacla", "pendulum"),
-                                               ("cacla", "pendulum-dopri5"),
+@pytest.mark.parametrize("algorithm, system", [pytest.param("sarsa", "pendulum", marks=pytest.mark.long),
+                                               ("cacla", "pendulum"),
+                                               pytest.param("cacla", "pendulum-dopri5", marks=pytest.mark.long),
                                                pytest.param("cacla", "double_integrator", marks=pytest.mark.long)])
 def test_the_compiled_step_equals_the_eager_step(algorithm, system, tmp_path):
     cfg = _cfg(algorithm, system)
