@@ -175,7 +175,8 @@ def test_cli_config_error_is_one_line_exit_2(tmp_path):
 @pytest.mark.long  # (tens of seconds: the long checks, which CI runs too)
 def test_kill_9_then_resume_gives_the_uninterrupted_result(tmp_path):
     cfg_path = tmp_path / "exp.yaml"
-    cfg_path.write_text("name: k9\nalgorithm: sarsa\nruns: 2\ntrials: 20\nseed: 4\ncheckpoint_every: 2\n"
+    # (long enough that a kill soon after its first checkpoint finds it running on a fast machine)
+    cfg_path.write_text("name: k9\nalgorithm: sarsa\nruns: 2\ntrials: 120\nseed: 4\ncheckpoint_every: 2\n"
                         "integrator:\n  method: rk4\n  native: true\n  compile: false\n")
     cmd = [sys.executable, "-m", "safe_rl.cli", "train", str(cfg_path), "--no-progress", "--json"]
     ref = subprocess.run(cmd + ["--out", str(tmp_path / "ref")], capture_output=True, text=True, timeout=300)
@@ -186,7 +187,7 @@ def test_kill_9_then_resume_gives_the_uninterrupted_result(tmp_path):
     deadline = time.time() + 240
     while not ckpt.exists() and time.time() < deadline and proc.poll() is None:
         time.sleep(0.2)
-    time.sleep(1.0)
+    time.sleep(0.3)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     assert ckpt.exists()
