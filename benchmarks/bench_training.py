@@ -77,8 +77,8 @@ def ours(runs: int, trials: int, integrator: str, compile_step: bool = True,
     """``(lane-steps/s, seconds, first-call seconds)`` of the real training loop.
 
     ``integrator``: ``native`` (the C interval, the shipped configs' choice), ``torch`` (the
-    pendulum's torch RK4 in compiled column-form chunks, no C: what a system written only in
-    torch gets; it runs between the compiled step's two graphs),
+    pendulum's torch RK4 in compiled column-form chunks, no C; it runs between the compiled
+    step's two graphs),
     or ``dopri5`` (the adaptive Dormand-Prince in C, rtol 1e-6, atol 1e-9). ``compile_step``: the training step as one ``torch.compile`` graph (the
     shipped configs) or eager. The first call (20 steps of the same run: compilation, kernel
     build) is timed separately.

@@ -220,6 +220,35 @@ def test_the_compiled_torch_dopri5_interval_is_the_eager_one(caplog):
     torch.testing.assert_close(b.x, a.x, rtol=1e-10, atol=1e-12, equal_nan=True)
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize("system", ["double_integrator", "cart_pole"])
+def test_every_systems_compiled_torch_dopri5_interval_runs_and_is_the_eager_one(system):
+    """The other systems' closed loops and ``L`` inside the compiled interval's while-loop (the
+    pendulum's: above). The double integrator's ``L`` (an ``einsum``) there crashed the process
+    under inductor's C++ wrapper, which is why a graph with a loop runs the Python one
+    (:func:`safe_rl.compile_options.host_wrapper_options`)."""
+    from safe_rl.integration.integrator import IntegratorConfig
+    from safe_rl.systems.registry import make_system
+
+    s = make_system(system)
+    gen = torch.Generator().manual_seed(5)
+    x = s.start_state(6) + 0.05 * torch.randn(6, s.state_dim, generator=gen, dtype=torch.float64)
+    w = s.param_low + (s.param_high - s.param_low) * torch.rand(6, 1, generator=gen, dtype=torch.float64)
+
+    def integrator(compile: bool) -> Integrator:
+        return Integrator(s.closed_loop_prepared, s.goal_event, s.decision_interval,
+                          IntegratorConfig(method="dopri5", compile=compile), prepare=s.prepare_param,
+                          lyapunov=s.lyapunov if s.descends else None)
+
+    eager, compiled = integrator(False), integrator(True)
+    for _ in range(3):
+        a, b = eager(x, w), compiled(x, w)
+        assert compiled.backend == "compiled-dopri5"
+        torch.testing.assert_close(b.x, a.x, rtol=1e-10, atol=1e-12, equal_nan=True)
+        assert torch.equal(a.hit, b.hit) and a.attempts == b.attempts > 0
+        x = a.x
+
+
 def test_a_vector_field_that_cannot_be_compiled_whole_runs_eagerly_with_a_warning(caplog):
     """The compiled Dormand–Prince interval is one graph (its attempts a loop in it), which a graph
     break in the system's code cannot sit inside: the integrator then says so and runs the same

@@ -81,10 +81,11 @@ def _cfg(algorithm: str, system: str = "pendulum") -> ExperimentConfig:
     cfg = ExperimentConfig(name=f"c-{algorithm}", algorithm=algorithm, system=system, runs=3, trials=6, seed=4)
     if system == "pendulum":  # the native RK4 or Dormand-Prince: one custom-operator node of the graph
         cfg.integrator = IntegratorConfig(method=method, native=True)
-    else:  # a system written only in torch: its RK4 interval runs between the step's two graphs
-        cfg.rbf.centers = [9, 9]
+    else:  # a system written only in torch: its RK4 interval runs between the step's two graphs,
+        cfg.rbf.centers = [9, 9]  # its compiled Dormand–Prince interval is traced into the one graph
         cfg.gamma = 0.9
-        cfg.integrator = IntegratorConfig(method="rk4", substeps=4, chunk=4)
+        cfg.integrator = (IntegratorConfig(method="dopri5", compile=True) if method == "dopri5"
+                          else IntegratorConfig(method="rk4", substeps=4, chunk=4))
     return cfg
 
 
@@ -92,7 +93,8 @@ def _cfg(algorithm: str, system: str = "pendulum") -> ExperimentConfig:
 @pytest.mark.parametrize("algorithm, system", [pytest.param("sarsa", "pendulum", marks=pytest.mark.long),
                                                ("cacla", "pendulum"),
                                                pytest.param("cacla", "pendulum-dopri5", marks=pytest.mark.long),
-                                               pytest.param("cacla", "double_integrator", marks=pytest.mark.long)])
+                                               pytest.param("cacla", "double_integrator", marks=pytest.mark.long),
+                                               ("sarsa", "double_integrator-dopri5")])
 def test_the_compiled_step_equals_the_eager_step(algorithm, system, tmp_path):
     cfg = _cfg(algorithm, system)
     _same_records(train(cfg, progress=False).records,
@@ -131,10 +133,12 @@ def test_the_step_mode_is_decided_once_and_stated(caplog):
     from safe_rl.training.agents import build_agent
     from safe_rl.training.loop import make_training_env
 
-    for method, native, graphs in (("rk4", True, "one graph"), ("dopri5", True, "one graph"),
-                                   ("dopri5", False, "two graphs")):
+    for method, native, compiled, graphs in (("rk4", True, False, "one graph"), ("dopri5", True, False, "one graph"),
+                                             ("dopri5", False, False, "two graphs"),
+                                             ("rk4", False, True, "two graphs"),
+                                             ("dopri5", False, True, "one graph (compiled-dopri5 interval, traced")):
         cfg = _cfg("cacla")
-        cfg.integrator = IntegratorConfig(method=method, native=native)
+        cfg.integrator = IntegratorConfig(method=method, native=native, compile=compiled)
         env = make_training_env(cfg, "cpu")
         agent = build_agent(cfg, env.base_env.system, torch.Generator().manual_seed(0), "cpu")
         caplog.clear()
@@ -142,3 +146,29 @@ def test_the_step_mode_is_decided_once_and_stated(caplog):
             step = TrainingStep(env, agent, cfg.trials, compile=True)
         assert step.mode == "compiled" and graphs in caplog.text, caplog.text
         assert TrainingStep(env, agent, cfg.trials).mode == "eager"
+
+
+@pytest.mark.slow
+def test_a_system_the_steps_graph_cannot_hold_whole_trains_as_two_graphs_with_a_warning(monkeypatch, caplog):
+    """A graph break in a torch-only system's vector field cannot sit inside the traced interval's
+    while_loop: the step says so once and runs as two graphs around the interval (which itself
+    then runs eagerly, with its own warning), with the eager step's records."""
+    from safe_rl.systems.double_integrator import DoubleIntegrator
+
+    plain = DoubleIntegrator.closed_loop_prepared
+
+    def with_a_graph_break(self, x, prepared):
+        torch._dynamo.graph_break()
+        return plain(self, x, prepared)
+
+    monkeypatch.setattr(DoubleIntegrator, "closed_loop_prepared", with_a_graph_break)
+    cfg = _cfg("cacla", "double_integrator-dopri5")
+    cfg.trials = 3
+    eager = train(cfg, progress=False).records
+    caplog.clear()
+    with caplog.at_level("WARNING"):
+        compiled = train(dataclasses.replace(cfg, compile=True), progress=False).records
+    warned = [r.getMessage() for r in caplog.records if r.levelname == "WARNING"]
+    assert sum("could not be traced into the step's graph" in m for m in warned) == 1, warned
+    assert sum("could not be compiled" in m for m in warned) == 1, warned
+    _same_records(eager, compiled)

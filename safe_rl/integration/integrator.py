@@ -137,11 +137,13 @@ class Integrator:
             start, advance = dopri5_functions(rhs, self.duration, event=event, rtol=c.rtol, atol=c.atol,
                                               lyapunov=lyapunov, slack=self.slack or 0.0)
             self._eager_interval = functools.partial(dopri5_interval, start, advance)
-            # (on the CPU the attempts' loop then runs in C++: host_wrapper_options)
-            options = {**COMPILE_OPTIONS, **host_wrapper_options(device)}
+            options = {**COMPILE_OPTIONS, **host_wrapper_options(device, loop=True)}
             self._step = (torch.compile(self._eager_interval, dynamic=False, fullgraph=True,
                                         recompile_limit=RECOMPILE_LIMIT, options=options)
                           if c.compile else self._eager_interval)
+        #: set by a compiled caller that traces the torch Dormand–Prince interval into its own graph
+        #: (the training step: :class:`~safe_rl.training.step.TrainingStep`); see :meth:`__call__`
+        self.traced_by_caller = False
         self.native, fallback = self._native_kernel(native, device, dtype)
         #: what runs: ``native-rk4``, ``native-dopri5``, ``compiled-rk4``, ``eager-rk4``,
         #: ``compiled-dopri5`` or ``eager-dopri5`` (decided here, but for the fallback above)
@@ -182,13 +184,19 @@ class Integrator:
             w = self.prepare(w)
         if self.native is not None:  # (inside torch.compile: one custom-operator node)
             return self.native(x, w)
+        if self.traced_by_caller and self.backend == "compiled-dopri5" and torch.compiler.is_compiling():
+            # the caller's graph holds the interval, its attempts a while_loop in it, rather than
+            # calling out of the graph into the interval's own; the attempts are not counted there
+            # (as for the native operator inside a graph)
+            x_end, hit, hit_time, _ = self._eager_interval(x, w)
+            return IntervalResult(x=x_end, hit=hit, hit_time=hit_time, attempts=0)
         return self._torch_interval(x, w)
 
     @torch.compiler.disable
     def _torch_interval(self, x: torch.Tensor, w: torch.Tensor) -> IntervalResult:
-        """The torch RK4 or dopri5 interval. A compiled training step does not trace it: the
-        interval runs as configured (its own compiled chunks, the compiled dopri5 interval's one
-        graph, or eagerly) between the step's graphs."""
+        """The torch RK4 or dopri5 interval, called out of a compiled caller's graph (unless the
+        caller traces the compiled dopri5 interval itself: ``traced_by_caller``): it runs as
+        configured (its own compiled chunks, the compiled dopri5 interval's one graph, or eagerly)."""
         c = self.config
         if c.method == "rk4":
             return integrate_rk4(self.rhs, x, w, self.duration, event=self.event, substeps=c.substeps,

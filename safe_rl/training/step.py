@@ -10,11 +10,12 @@ Every random number a step may use is taken eagerly, before the step, from the e
 random streams (:meth:`~safe_rl.training.agents.Agent.draws`; SARSA looks at the numbers of a
 reset lane's choice ahead and uses them up only where a lane was reset), so the step itself is
 a pure function of tensors, partial resets included. With ``compile=True`` it runs under
-``torch.compile``: with a native interval (RK4 or Dormand-Prince) as one graph (the interval is
-the custom operator ``safe_rl::native_interval`` inside it); with a torch interval (RK4 or
-dopri5, for a system written only in torch) as two graphs, before and after the interval,
-which runs as its integrator is configured (compiled RK4 chunks, the compiled Dormand–Prince
-interval's one graph, or eagerly).
+``torch.compile`` as one graph where it can: with a native interval (RK4 or Dormand-Prince) the
+interval is the custom operator ``safe_rl::native_interval`` inside it; with a compiled torch
+Dormand–Prince interval (a system written only in torch) the interval is traced into it, its
+step attempts a ``torch.while_loop`` of the graph. Otherwise (a torch RK4 or an eager torch
+interval, or a system whose code the step's graph cannot hold whole) the step runs as two
+graphs, before and after the interval, which runs as its integrator is configured.
 """
 
 from __future__ import annotations
@@ -82,7 +83,7 @@ _TENSOR_GUARDS = functools.partial(torch.compiler.keep_tensor_guards_unsafe, kee
 _COMPILED: dict[str, object] = {}
 
 
-def _compiled_step(key: str, fullgraph: bool, device):
+def _compiled_step(key: str, fullgraph: bool, device, loop: bool = False):
     """``torch.compile`` of :meth:`TrainingStep._step`, one per ``key``, with tensor guards only.
 
     Dynamo keys its cache on the code object; each ``key`` gets a private copy of the code, so
@@ -97,12 +98,15 @@ def _compiled_step(key: str, fullgraph: bool, device):
     Every key compiles one graph with static shapes, the default of a first compile; with the
     lane count in the key no shape changes under a key, so the step does not need
     ``dynamic=False``, which re-applies a config patch on every call (measurably dearer per step).
+    ``loop``: the graph holds a ``torch.while_loop`` (a traced torch Dormand–Prince interval),
+    which decides the host wrapper (:func:`~safe_rl.compile_options.host_wrapper_options`).
     """
     if key not in _COMPILED:
         fn = TrainingStep._step
         private = types.FunctionType(fn.__code__.replace(), fn.__globals__, fn.__name__, fn.__defaults__,
                                      fn.__closure__)
-        options = {"guard_filter_fn": _TENSOR_GUARDS, **COMPILE_OPTIONS, **host_wrapper_options(device)}
+        options = {"guard_filter_fn": _TENSOR_GUARDS, **COMPILE_OPTIONS,
+                   **host_wrapper_options(device, loop=loop)}
         _COMPILED[key] = torch.compile(private, fullgraph=fullgraph, recompile_limit=64, options=options)
     return _COMPILED[key]
 
@@ -115,8 +119,8 @@ class TrainingStep:
         agent: its learner.
         trials: trials per lane; a lane stops learning after that many (it keeps stepping
             until every lane of the env has finished).
-        compile: run the step under ``torch.compile`` (one graph with a native interval, two
-            around a torch interval).
+        compile: run the step under ``torch.compile`` (one graph with a native or a compiled
+            torch Dormand–Prince interval, two around any other torch interval).
 
     Examples:
         >>> import torch
@@ -141,24 +145,32 @@ class TrainingStep:
         integrator = self.transition.base.integrator
         #: ``compiled`` or ``eager``: decided here, once
         self.mode = "compiled" if compile else "eager"
+        #: the torch Dormand–Prince interval is traced into the step's one graph (see _compile)
+        self.traces_interval = False
         if self.mode == "compiled":
-            # the native interval is a node of the step's one graph; a torch interval runs between
-            # two graphs, as the integrator is configured (see Integrator._torch_interval)
-            whole = integrator.native is not None
-            base = self.transition.base
-            system = base.system
-            key = repr((lane_key(agent.cfg), f"{type(system).__module__}.{type(system).__qualname__}",
-                        repr(getattr(system, "params", None)), base.dt, base.max_steps, str(base.dtype),
-                        self.transition.constraint.tolerance, self.transition.constraint.certified_level,
-                        self.transition.constraint.certified_floor,
-                        dataclasses.asdict(integrator.config),
-                        integrator.backend, getattr(integrator.native, "handle", None), str(self.device),
-                        self.trials, tuple(agent.block_sizes)))
-            self._fn = functools.partial(_compiled_step(key, fullgraph=whole, device=self.device), self)
-            log.info("training step: compiled, %s (%s interval)", "one graph" if whole else
-                     "two graphs around the interval", integrator.backend)
+            self._fn = self._compile(traced=integrator.native is None and integrator.backend == "compiled-dopri5")
         else:
             self._fn = self._step
+
+    def _compile(self, traced: bool):
+        """The compiled step: one graph with a native interval (an operator node of it) or, with
+        ``traced``, the torch Dormand–Prince interval traced into it; else two graphs around the
+        torch interval, which runs as its integrator is configured (``Integrator._torch_interval``)."""
+        integrator = self.transition.base.integrator
+        whole = integrator.native is not None or traced
+        self.traces_interval = integrator.traced_by_caller = traced
+        base, agent = self.transition.base, self.agent
+        system = base.system
+        key = repr((lane_key(agent.cfg), f"{type(system).__module__}.{type(system).__qualname__}",
+                    repr(getattr(system, "params", None)), base.dt, base.max_steps, str(base.dtype),
+                    self.transition.constraint.tolerance, self.transition.constraint.certified_level,
+                    self.transition.constraint.certified_floor,
+                    dataclasses.asdict(integrator.config),
+                    integrator.backend, getattr(integrator.native, "handle", None), str(self.device),
+                    self.trials, tuple(agent.block_sizes), traced))
+        log.info("training step: compiled, %s (%s interval%s)", "one graph" if whole else
+                 "two graphs around the interval", integrator.backend, ", traced into it" if traced else "")
+        return functools.partial(_compiled_step(key, fullgraph=whole, device=self.device, loop=traced), self)
 
     # ---- the first action ---------------------------------------------------------------------
     @torch.no_grad()
@@ -182,7 +194,20 @@ class TrainingStep:
         agent = self.agent
         # CACLA draws the next action's noise (it acts after its update); SARSA the numbers of its
         # choice at s' and of a reset lane's choice at its start state
-        new, outcome = self._fn(state, agent.draws(state.t))
+        draws = agent.draws(state.t)
+        try:
+            new, outcome = self._fn(state, draws)
+        except torch._dynamo.exc.TorchDynamoException as err:
+            if not self.traces_interval:
+                raise
+            # e.g. a graph break in the system's code, which the interval's while_loop cannot hold:
+            # the step as two graphs around the interval from now on (nothing ran: a graph that
+            # cannot be traced fails before it runs, so the same draws serve the retry)
+            reason = (str(err).strip().splitlines() or [type(err).__name__])[0]
+            log.warning("training step: the torch dopri5 interval could not be traced into the step's graph "
+                        "(%s: %s); the step runs as two graphs around it", type(err).__name__, reason)
+            self._fn = self._compile(traced=False)
+            new, outcome = self._fn(state, draws)
         flags = outcome.any.tolist()  # (the step's one device sync)
         if len(flags) != 3 + len(agent.block_sizes):
             raise RuntimeError(f"the training step returned flags for {len(flags) - 3} blocks of lanes, the agent has "
