@@ -1,4 +1,4 @@
-"""A system written only in torch against the native pendulum: lane-steps per second, one run.
+"""A system written only in torch against the native pendulum: lane-steps per second, in one process.
 
 CACLA on ``examples/custom_system.py``'s spring–mass (no C closed loop: the default Dormand–Prince
 in torch, which a run of ``AUTO_COMPILE_TRIALS`` trials or more compiles by itself) and on the

@@ -94,11 +94,14 @@ def _cfg(algorithm: str, system: str = "pendulum") -> ExperimentConfig:
                                                ("cacla", "pendulum"),
                                                pytest.param("cacla", "pendulum-dopri5", marks=pytest.mark.long),
                                                pytest.param("cacla", "double_integrator", marks=pytest.mark.long),
-                                               ("sarsa", "double_integrator-dopri5")])
-def test_the_compiled_step_equals_the_eager_step(algorithm, system, tmp_path):
+                                               ("sarsa", "double_integrator-dopri5"),
+                                               pytest.param("cacla", "double_integrator-dopri5", marks=pytest.mark.long)])
+def test_the_compiled_step_equals_the_eager_step(algorithm, system, tmp_path, caplog):
     cfg = _cfg(algorithm, system)
-    _same_records(train(cfg, progress=False).records,
-                  train(dataclasses.replace(cfg, compile=True), progress=False).records)
+    with caplog.at_level("WARNING"):
+        _same_records(train(cfg, progress=False).records,
+                      train(dataclasses.replace(cfg, compile=True), progress=False).records)
+    assert not caplog.records, caplog.text  # (the one graph compiled: no fallback to two graphs)
     if algorithm == "sarsa":  # another value table and seed reuse the graph: the table is an input, not baked in
         from safe_rl.training import step
 
@@ -169,6 +172,11 @@ def test_a_system_the_steps_graph_cannot_hold_whole_trains_as_two_graphs_with_a_
     with caplog.at_level("WARNING"):
         compiled = train(dataclasses.replace(cfg, compile=True), progress=False).records
     warned = [r.getMessage() for r in caplog.records if r.levelname == "WARNING"]
-    assert sum("could not be traced into the step's graph" in m for m in warned) == 1, warned
-    assert sum("could not be compiled" in m for m in warned) == 1, warned
+    assert sum("with the torch dopri5 interval traced into it, could not be compiled" in m for m in warned) == 1, warned
+    assert sum("interval could not be compiled" in m for m in warned) == 1, warned  # (the integrator's)
     _same_records(eager, compiled)
+    caplog.clear()  # a later step of the same experiment (a rebuilt env, a resumed run) goes to two graphs at once
+    with caplog.at_level("WARNING"):
+        again = train(dataclasses.replace(cfg, compile=True), progress=False).records
+    assert not [r for r in caplog.records if r.name == "safe_rl.training.step"], caplog.text
+    _same_records(eager, again)

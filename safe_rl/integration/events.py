@@ -26,7 +26,7 @@ class IntervalResult:
     x: torch.Tensor  # (N, n) state at the interval end, or at the goal entry for hit lanes
     hit: torch.Tensor  # (N,) bool: entered the goal inside the interval
     hit_time: torch.Tensor  # (N,) entry time from the interval start (duration if no hit)
-    attempts: int  # number of (batched) step attempts, for cost reporting
+    attempts: int  # number of (batched) step attempts, for cost reporting (0 where counted inside a graph)
 
 
 def hermite(x0, f0, x1, f1, h, s):

@@ -139,8 +139,9 @@ class ExperimentConfig:
     """Trials (of the slowest lane) between two checkpoints."""
     compile: bool = False
     """Run each training step under ``torch.compile`` (the first step of each lane count compiles
-    once, cold or from the cache: docs/speed.md): one graph with a native interval, two around a
-    torch interval; the numbers are those of the eager step up to rounding."""
+    once, cold or from the cache: docs/speed.md): one graph with a native or a compiled torch
+    Dormand–Prince interval, two around any other torch interval; the numbers are those of the
+    eager step up to rounding."""
     integrator: IntegratorConfig = field(
         default_factory=lambda: IntegratorConfig(method="rk4", compile=True, native=True))
     """How each decision interval is integrated (:class:`~safe_rl.integration.integrator.IntegratorConfig`)."""

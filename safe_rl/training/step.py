@@ -82,6 +82,10 @@ _TENSOR_GUARDS = functools.partial(torch.compiler.keep_tensor_guards_unsafe, kee
 #: compiled steps by what they bake in (see :func:`_compiled_step`)
 _COMPILED: dict[str, object] = {}
 
+#: the keys of steps whose one graph with the torch interval traced into it could not be
+#: compiled: a later step of the same key (a rebuilt env, a resumed run) goes to two graphs at once
+_UNTRACEABLE: set[str] = set()
+
 
 def _compiled_step(key: str, fullgraph: bool, device, loop: bool = False):
     """``torch.compile`` of :meth:`TrainingStep._step`, one per ``key``, with tensor guards only.
@@ -157,20 +161,25 @@ class TrainingStep:
         ``traced``, the torch Dormand–Prince interval traced into it; else two graphs around the
         torch interval, which runs as its integrator is configured (``Integrator._torch_interval``)."""
         integrator = self.transition.base.integrator
-        whole = integrator.native is not None or traced
-        self.traces_interval = integrator.traced_by_caller = traced
         base, agent = self.transition.base, self.agent
         system = base.system
-        key = repr((lane_key(agent.cfg), f"{type(system).__module__}.{type(system).__qualname__}",
-                    repr(getattr(system, "params", None)), base.dt, base.max_steps, str(base.dtype),
-                    self.transition.constraint.tolerance, self.transition.constraint.certified_level,
-                    self.transition.constraint.certified_floor,
-                    dataclasses.asdict(integrator.config),
-                    integrator.backend, getattr(integrator.native, "handle", None), str(self.device),
-                    self.trials, tuple(agent.block_sizes), traced))
+
+        def key(traced: bool) -> str:
+            return repr((lane_key(agent.cfg), f"{type(system).__module__}.{type(system).__qualname__}",
+                         repr(getattr(system, "params", None)), base.dt, base.max_steps, str(base.dtype),
+                         self.transition.constraint.tolerance, self.transition.constraint.certified_level,
+                         self.transition.constraint.certified_floor,
+                         dataclasses.asdict(integrator.config),
+                         integrator.backend, getattr(integrator.native, "handle", None), str(self.device),
+                         self.trials, tuple(agent.block_sizes), traced))
+
+        traced = traced and key(True) not in _UNTRACEABLE
+        whole = integrator.native is not None or traced
+        self.traces_interval = traced
+        self._key = key(traced)
         log.info("training step: compiled, %s (%s interval%s)", "one graph" if whole else
                  "two graphs around the interval", integrator.backend, ", traced into it" if traced else "")
-        return functools.partial(_compiled_step(key, fullgraph=whole, device=self.device, loop=traced), self)
+        return functools.partial(_compiled_step(self._key, fullgraph=whole, device=self.device, loop=traced), self)
 
     # ---- the first action ---------------------------------------------------------------------
     @torch.no_grad()
@@ -195,18 +204,24 @@ class TrainingStep:
         # CACLA draws the next action's noise (it acts after its update); SARSA the numbers of its
         # choice at s' and of a reset lane's choice at its start state
         draws = agent.draws(state.t)
+        # (the integrator is the env's: another step on the same env may have set it otherwise)
+        self.transition.base.integrator.traced_by_caller = self.traces_interval
         try:
             new, outcome = self._fn(state, draws)
-        except torch._dynamo.exc.TorchDynamoException as err:
+        except (torch._dynamo.exc.TorchDynamoException, torch._dynamo.exc.FailOnRecompileLimitHit) as err:
             if not self.traces_interval:
                 raise
             # e.g. a graph break in the system's code, which the interval's while_loop cannot hold:
             # the step as two graphs around the interval from now on (nothing ran: a graph that
-            # cannot be traced fails before it runs, so the same draws serve the retry)
+            # cannot be compiled fails before it runs, so the same draws serve the retry; a real
+            # error in the code is raised again by the retry)
             reason = (str(err).strip().splitlines() or [type(err).__name__])[0]
-            log.warning("training step: the torch dopri5 interval could not be traced into the step's graph "
-                        "(%s: %s); the step runs as two graphs around it", type(err).__name__, reason)
+            log.warning("training step: the step's one graph, with the torch dopri5 interval traced into it, could "
+                        "not be compiled (%s: %s); the step runs as two graphs around the interval", type(err).__name__,
+                        reason)
+            _UNTRACEABLE.add(self._key)
             self._fn = self._compile(traced=False)
+            self.transition.base.integrator.traced_by_caller = False
             new, outcome = self._fn(state, draws)
         flags = outcome.any.tolist()  # (the step's one device sync)
         if len(flags) != 3 + len(agent.block_sizes):
