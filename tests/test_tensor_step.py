@@ -180,3 +180,20 @@ def test_a_system_the_steps_graph_cannot_hold_whole_trains_as_two_graphs_with_a_
         again = train(dataclasses.replace(cfg, compile=True), progress=False).records
     assert not [r for r in caplog.records if r.name == "safe_rl.training.step"], caplog.text
     _same_records(eager, again)
+
+
+@pytest.mark.slow
+def test_a_step_compiled_after_another_systems_keeps_its_values_static(caplog):
+    """Dynamo remembers, per function, which floats and sizes changed between its compiles and
+    makes them symbolic in the next (also after a finished block of lanes leaves the env); each
+    step key's copy of the step has its own name, so another system's interval length or another
+    lane count does not turn this step's into symbols (a symbolic float cannot enter the traced
+    interval's while_loop: the step fell back to two graphs)."""
+    first = _cfg("cacla")
+    first.runs, first.trials = 2, 2
+    train(dataclasses.replace(first, compile=True), progress=False)
+    cfg = _cfg("sarsa", "double_integrator-dopri5")
+    cfg.trials = 3
+    with caplog.at_level("WARNING"):
+        train(dataclasses.replace(cfg, compile=True), progress=False)
+    assert not [r for r in caplog.records if r.name == "safe_rl.training.step"], caplog.text

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import hashlib
 import logging
 import types
 from typing import NamedTuple
@@ -107,8 +108,13 @@ def _compiled_step(key: str, fullgraph: bool, device, loop: bool = False):
     """
     if key not in _COMPILED:
         fn = TrainingStep._step
-        private = types.FunctionType(fn.__code__.replace(), fn.__globals__, fn.__name__, fn.__defaults__,
-                                     fn.__closure__)
+        # the copy's own name: dynamo keeps what it learns of a function between compiles (a float
+        # or a size that changed becomes symbolic: "automatic dynamic", also saved in the compile
+        # cache) by the code's file, line and name, so that a copy named as the others would
+        # inherit their changes (e.g. another system's interval length, another lane count)
+        name = f"_step_{hashlib.sha256(key.encode()).hexdigest()[:16]}"
+        code = fn.__code__.replace(co_name=name, co_qualname=f"TrainingStep.{name}")
+        private = types.FunctionType(code, fn.__globals__, name, fn.__defaults__, fn.__closure__)
         options = {"guard_filter_fn": _TENSOR_GUARDS, **COMPILE_OPTIONS,
                    **host_wrapper_options(device, loop=loop)}
         _COMPILED[key] = torch.compile(private, fullgraph=fullgraph, recompile_limit=64, options=options)
