@@ -1,4 +1,5 @@
-"""The one definition of the inductor options that depend on the device a graph runs on."""
+"""How safe_rl compiles, defined once: the inductor options that depend on the device a graph runs
+on, how many compiles one function may keep, and what a compile that fails raises."""
 
 from __future__ import annotations
 
@@ -23,3 +24,22 @@ def host_wrapper_options(device: torch.device | str | None, *, loop: bool = Fals
     """
     cpu = device is None or torch.device(device).type == "cpu"
     return {"cpp_wrapper": True} if cpu and not loop else {}
+
+
+#: compiles of one function the process may keep (each lane count or system is a static graph of
+#: the same code: past the limit a whole-graph compile fails rather than falling back)
+RECOMPILE_LIMIT = 64
+
+#: what a ``torch.compile`` that cannot compile a whole graph raises at its call (before anything
+#: runs): a graph break under ``fullgraph=True``, a failed trace, the recompile limit reached
+COMPILE_FAILURES = (torch._dynamo.exc.TorchDynamoException, torch._dynamo.exc.FailOnRecompileLimitHit)
+
+
+def compile_failure(err: BaseException) -> str:
+    """``type: first line`` of a :data:`COMPILE_FAILURES` error, for a one-line warning.
+
+    Examples:
+        >>> compile_failure(torch._dynamo.exc.Unsupported("graph break\\nmore detail"))
+        'Unsupported: graph break'
+    """
+    return f"{type(err).__name__}: {(str(err).strip().splitlines() or [type(err).__name__])[0]}"

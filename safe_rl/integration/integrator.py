@@ -9,7 +9,7 @@ from typing import Callable, Literal
 
 import torch
 
-from safe_rl.compile_options import host_wrapper_options
+from safe_rl.compile_options import COMPILE_FAILURES, RECOMPILE_LIMIT, compile_failure, host_wrapper_options
 from safe_rl.integration.clf import DEFAULT_SLACK
 from safe_rl.integration.dopri5 import dopri5_functions, dopri5_interval, integrate_dopri5
 from safe_rl.integration.events import IntervalResult
@@ -28,9 +28,6 @@ Method = Literal["dopri5", "rk4"]
 #: re-asserted on every call. (The compiles are ``dynamic=False``: every Integrator of the process
 #: shares their cache, and a new lane count must compile static graphs again, not dynamic ones.)
 COMPILE_OPTIONS = {"max_fusion_size": 4096, "size_asserts": False}
-#: compiles of one function the process may keep (each Integrator's lane count is a static graph
-#: of the same code: past the limit a whole-graph compile would fail, not fall back)
-RECOMPILE_LIMIT = 64
 
 
 #: the tolerances dopri5 accepts: up to MATLAB ode45's default rtol (1e-3), down to a few ulps
@@ -205,14 +202,13 @@ class Integrator:
         try:
             return integrate_dopri5(self.rhs, x, w, self.duration, event=self.event, rtol=c.rtol, atol=c.atol,
                                     interval_fn=self._step, lyapunov=self.lyapunov, slack=self.slack or 0.0)
-        except (torch._dynamo.exc.TorchDynamoException, torch._dynamo.exc.FailOnRecompileLimitHit) as err:
+        except COMPILE_FAILURES as err:
             if self._step is self._eager_interval:
                 raise
             # e.g. a vector field torch.compile cannot capture whole (a graph break in the system's
             # code cannot sit inside the attempts' loop): the same definition, eagerly, from now on
             # (a real error in the system's code is raised again by the eager run)
-            reason = (str(err).strip().splitlines() or [type(err).__name__])[0]
-            log.warning("integrator: the torch dopri5 interval could not be compiled (%s: %s); running it eagerly",
-                        type(err).__name__, reason)
+            log.warning("integrator: the torch dopri5 interval could not be compiled (%s); running it eagerly",
+                        compile_failure(err))
             self._step, self.backend = self._eager_interval, "eager-dopri5"
             return self._torch_interval(x, w)

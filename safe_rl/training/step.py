@@ -29,7 +29,7 @@ from typing import NamedTuple
 
 import torch
 
-from safe_rl.compile_options import host_wrapper_options
+from safe_rl.compile_options import COMPILE_FAILURES, RECOMPILE_LIMIT, compile_failure, host_wrapper_options
 from safe_rl.envs.tensor_step import ConstrainedStep
 from safe_rl.integration.masks import any_lane
 from safe_rl.training.agents import Agent
@@ -117,7 +117,7 @@ def _compiled_step(key: str, fullgraph: bool, device, loop: bool = False):
         private = types.FunctionType(code, fn.__globals__, name, fn.__defaults__, fn.__closure__)
         options = {"guard_filter_fn": _TENSOR_GUARDS, **COMPILE_OPTIONS,
                    **host_wrapper_options(device, loop=loop)}
-        _COMPILED[key] = torch.compile(private, fullgraph=fullgraph, recompile_limit=64, options=options)
+        _COMPILED[key] = torch.compile(private, fullgraph=fullgraph, recompile_limit=RECOMPILE_LIMIT, options=options)
     return _COMPILED[key]
 
 
@@ -152,7 +152,8 @@ class TrainingStep:
         self.agent = agent
         self.trials = int(trials)
         self.device = env.device
-        integrator = self.transition.base.integrator
+        #: the env's integrator (the step tells it whether the step's graph traces its interval)
+        self.integrator = integrator = self.transition.base.integrator
         #: ``compiled`` or ``eager``: decided here, once
         self.mode = "compiled" if compile else "eager"
         #: the torch Dormand–Prince interval is traced into the step's one graph (see _compile)
@@ -166,7 +167,7 @@ class TrainingStep:
         """The compiled step: one graph with a native interval (an operator node of it) or, with
         ``traced``, the torch Dormand–Prince interval traced into it; else two graphs around the
         torch interval, which runs as its integrator is configured (``Integrator._torch_interval``)."""
-        integrator = self.transition.base.integrator
+        integrator = self.integrator
         base, agent = self.transition.base, self.agent
         system = base.system
 
@@ -211,23 +212,21 @@ class TrainingStep:
         # choice at s' and of a reset lane's choice at its start state
         draws = agent.draws(state.t)
         # (the integrator is the env's: another step on the same env may have set it otherwise)
-        self.transition.base.integrator.traced_by_caller = self.traces_interval
+        self.integrator.traced_by_caller = self.traces_interval
         try:
             new, outcome = self._fn(state, draws)
-        except (torch._dynamo.exc.TorchDynamoException, torch._dynamo.exc.FailOnRecompileLimitHit) as err:
+        except COMPILE_FAILURES as err:
             if not self.traces_interval:
                 raise
             # e.g. a graph break in the system's code, which the interval's while_loop cannot hold:
             # the step as two graphs around the interval from now on (nothing ran: a graph that
             # cannot be compiled fails before it runs, so the same draws serve the retry; a real
             # error in the code is raised again by the retry)
-            reason = (str(err).strip().splitlines() or [type(err).__name__])[0]
             log.warning("training step: the step's one graph, with the torch dopri5 interval traced into it, could "
-                        "not be compiled (%s: %s); the step runs as two graphs around the interval", type(err).__name__,
-                        reason)
+                        "not be compiled (%s); the step runs as two graphs around the interval", compile_failure(err))
             _UNTRACEABLE.add(self._key)
             self._fn = self._compile(traced=False)
-            self.transition.base.integrator.traced_by_caller = False
+            self.integrator.traced_by_caller = False
             new, outcome = self._fn(state, draws)
         flags = outcome.any.tolist()  # (the step's one device sync)
         if len(flags) != 3 + len(agent.block_sizes):
